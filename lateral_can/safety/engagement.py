@@ -1,0 +1,97 @@
+"""The engagement state machine: when torque may be sent (pure).
+
+    OFF --ready--> READY --engage edge, mode inputs fresh, no override--> ACTIVE
+    ACTIVE --disengage | override--> RAMP_DOWN --torque at zero--> READY
+    any --fault--> FAULT (from ACTIVE / RAMP_DOWN through a fast RAMP_DOWN)
+    FAULT --faults gone and a new engage edge--> ACTIVE (or READY if the mode's inputs are not fresh)
+    READY --not ready--> OFF
+
+An *engage edge* is the command's mode going from off to angle or cascade: a command
+that was already on when the service became ready, or that stayed on through an
+override or a fault, never engages by itself.  Torque may be non-zero only in ACTIVE
+and RAMP_DOWN; the torque gate does the ramp (``fast`` for a fault: zero within 3 ticks).
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+from ..chain import Mode
+from ..numeric import new_tuple
+
+
+class State(enum.IntEnum):
+    OFF = 0          # inputs missing or invalid: nothing to control with
+    READY = 1        # inputs fresh and valid, waiting for an engage command
+    ACTIVE = 2       # torque requests sent
+    RAMP_DOWN = 3    # leaving ACTIVE: torque ramping to zero, then READY or FAULT
+    FAULT = 4        # latched until the faults are gone and a new engage arrives
+
+
+class Transition(NamedTuple):
+    state: State
+    mode: Mode          # the mode the chain runs in (OFF unless ACTIVE)
+    fast: bool          # RAMP_DOWN toward FAULT: the 3-tick ramp
+    reason: str | None  # why the state changed at this tick (None: it did not)
+
+
+class Engagement:
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = State.OFF
+        self.mode = Mode.OFF
+        self._after_ramp = State.READY
+        self._last_requested = Mode.OFF
+
+    def step(self, ready: bool, requested: Mode, mode_ready: bool, faults: int, override: bool,
+             torque_zero: bool) -> Transition:
+        """One tick.  `ready`: the estimation inputs are fresh and valid; `requested`: the command's
+        mode (OFF when the command is stale); `mode_ready`: the requested mode's inputs are fresh;
+        `faults`: Fault bits present now; `torque_zero`: the gate's last output was zero."""
+        edge = requested != Mode.OFF and self._last_requested == Mode.OFF
+        self._last_requested = requested
+        state, reason = self.state, None
+        if state == State.ACTIVE:
+            if faults:
+                state, reason, self._after_ramp = State.RAMP_DOWN, "fault", State.FAULT
+            elif override:
+                state, reason, self._after_ramp = State.RAMP_DOWN, "driver override", State.READY
+            elif requested == Mode.OFF:
+                state, reason, self._after_ramp = State.RAMP_DOWN, "disengage", State.READY
+            else:
+                self.mode = requested
+        elif state == State.RAMP_DOWN:
+            if faults and self._after_ramp != State.FAULT:
+                reason, self._after_ramp = "fault", State.FAULT
+            if torque_zero:
+                state, reason = self._after_ramp, reason or "torque at zero"
+        elif faults:
+            if state != State.FAULT:
+                state, reason = State.FAULT, "fault"
+        elif state == State.FAULT:
+            if edge:
+                state, reason = self._engage(ready, requested, mode_ready, override, fallback=State.READY)
+        elif not ready:
+            if state != State.OFF:
+                state, reason = State.OFF, "inputs not ready"
+        elif state == State.OFF:
+            state, reason = State.READY, "inputs ready"
+        elif edge:
+            state, reason = self._engage(ready, requested, mode_ready, override, fallback=State.READY)
+        if state != State.ACTIVE:
+            self.mode = Mode.OFF
+        self.state = state
+        return new_tuple(Transition, (state, self.mode, state == State.RAMP_DOWN and self._after_ramp == State.FAULT,
+                                      reason))
+
+    def _engage(self, ready: bool, requested: Mode, mode_ready: bool, override: bool,
+                fallback: State) -> tuple[State, str]:
+        if not ready or not mode_ready:
+            return (fallback if ready else State.OFF), "engage refused: inputs not fresh"
+        if override:
+            return fallback, "engage refused: driver override"
+        self.mode = requested
+        return State.ACTIVE, "engage"
