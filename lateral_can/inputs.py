@@ -1,8 +1,9 @@
-"""From the latest decoded roles to one tick's chain input (pure; shared by service, sim and replay).
+"""From the latest decoded roles to one tick's chain input and the facts the supervisor needs (pure).
 
-The mode comes from the command roles; a mode whose inputs are not all fresh is
-downgraded to off, so a stale sensor never steers (cascade is never silently turned
-into angle mode).  The safety gate (issue #4) takes over the engagement logic.
+Shared by the service, sim and replay.  The requested mode comes from the command
+roles (OFF while the command is stale); which inputs are stale or non-finite is
+listed for the requested mode.  The engagement itself is the safety supervisor's
+(lateral_can.safety): this module only reads.
 """
 
 from __future__ import annotations
@@ -19,15 +20,20 @@ ESTIMATION_ROLES = ("yaw_rate", "lat_accel", "speed", "steer_angle")
 ANGLE_ROLES = ESTIMATION_ROLES + ("command_mode", "command_angle")
 CASCADE_ROLES = ESTIMATION_ROLES + ("command_mode", "path_lat_error", "path_heading_error", "path_curvature")
 _VALUES = ("yaw_rate", "lat_accel", "speed", "steer_angle", "path_lat_error", "path_heading_error",
-           "path_curvature", "path_curvature_rate", "command_angle", "command_mode", "eps_torque")
+           "path_curvature", "path_curvature_rate", "command_angle")
 _MODES = {0.0: Mode.OFF, 1.0: Mode.ANGLE, 2.0: Mode.CASCADE}
 _NAN = math.nan
 
 
 class TickInput(NamedTuple):
-    chain: ChainInput
-    requested: Mode              # what the command asked for
-    missing: tuple[str, ...]     # roles stale or absent for the requested mode
+    chain: ChainInput            # mode: the requested one if its inputs are fresh, else OFF
+    requested: Mode              # what the command asks for (OFF while the command is stale)
+    missing: tuple[str, ...]     # roles stale, absent or non-finite for the requested mode
+    estimation_ready: bool       # the estimation roles are fresh and finite
+    driver_torque: float         # N m, NaN when not reported or stale
+    eps_torque: float            # N m measured at the pinion, NaN when not reported or stale
+    eps_state: float             # the EPS_STATE code, NaN when not reported or stale
+    since_frame: float           # s since the newest value of any role (inf before the first)
 
 
 class InputReader:
@@ -39,7 +45,8 @@ class InputReader:
         self._need = {mode: tuple((role, store.index.get(role, -1)) for role in roles)
                       for mode, roles in ((Mode.OFF, ESTIMATION_ROLES), (Mode.ANGLE, ANGLE_ROLES),
                                           (Mode.CASCADE, CASCADE_ROLES))}
-        self._eps = store.index.get("eps_torque", -1)
+        self._command = store.index.get("command_mode", -1)
+        self._optional = tuple(store.index.get(role, -1) for role in ("driver_torque", "eps_torque", "eps_state"))
         self._path = store.index.get("path_lat_error", -1)
 
     def _missing(self, mode: Mode, t: float) -> tuple[str, ...]:
@@ -47,21 +54,30 @@ class InputReader:
         return tuple(role for role, i in self._need[mode]
                      if i < 0 or t - times[i] > timeouts[i] or not math.isfinite(values[i]))
 
+    def _fresh(self, i: int, t: float) -> float:
+        store = self.store
+        if i < 0 or t - store.times[i] > store.timeouts[i]:
+            return _NAN
+        return store.values[i]
+
     def read(self, t: float, last_request: float) -> TickInput:
         """Chain input at time t; `last_request` stands for the applied torque when the car reports none."""
         store = self.store
-        values, times, timeouts = store.values, store.times, store.timeouts
+        values, times = store.values, store.times
         v = [values[i] if i >= 0 else _NAN for i in self._idx]
-        (yaw_rate, lat_accel, speed, steer_angle, e_y, e_psi, kappa, kappa_rate, angle, code, eps) = v
+        (yaw_rate, lat_accel, speed, steer_angle, e_y, e_psi, kappa, kappa_rate, angle) = v
+        code = self._fresh(self._command, t)
         requested = _MODES.get(code, Mode.OFF)
         missing = self._missing(requested, t)
-        mode = requested if not missing else Mode.OFF
-        i = self._eps
-        applied = eps if i >= 0 and t - times[i] <= timeouts[i] and math.isfinite(eps) else last_request
+        estimation_ready = not missing if requested == Mode.OFF else not self._missing(Mode.OFF, t)
+        driver, eps, eps_state = (self._fresh(i, t) for i in self._optional)
+        applied = eps if math.isfinite(eps) else last_request
         i = self._path
         path_age = t - times[i] if i >= 0 else math.inf
         chain = new_tuple(ChainInput, (
             yaw_rate, lat_accel, speed, steer_angle, applied,
             e_y if e_y == e_y else 0.0, e_psi if e_psi == e_psi else 0.0, kappa if kappa == kappa else 0.0,
-            kappa_rate if kappa_rate == kappa_rate else 0.0, mode, angle if angle == angle else 0.0, path_age))
-        return new_tuple(TickInput, (chain, requested, missing))
+            kappa_rate if kappa_rate == kappa_rate else 0.0, requested if not missing else Mode.OFF,
+            angle if angle == angle else 0.0, path_age))
+        return new_tuple(TickInput, (chain, requested, missing, estimation_ready, driver, eps, eps_state,
+                                     t - max(times)))
