@@ -380,3 +380,174 @@ def test_reset_forgets_everything(codec):
     assert math.isnan(codec.store.value("yaw_rate")) and codec.unmapped == 0
     assert codec.stats("VEHICLE_DYNAMICS").accepted == 0
     assert codec.encode_torque(1.0, True).frame.data[6] == 0
+
+
+# ---- multiplexed messages (one multiplexer level)
+
+# CHASSIS: an Intel page selector in bits 0-3 with a value table (page 5 has no signals but is
+# defined, as cantools decodes it), a counter and a CRC outside the pages, LON_ACCEL on pages 1
+# and 2 (SG_MUL_VAL_); page 3 carries nothing the map uses.  EPS_MUX: a Motorola selector byte.
+MUX_DBC = '''VERSION ""
+NS_ :
+BS_:
+BU_: CAR
+BO_ 768 CHASSIS: 8 CAR
+ SG_ PAGE M : 0|4@1+ (1,0) [0|15] "" Vector__XXX
+ SG_ COUNTER : 4|4@1+ (1,0) [0|15] "" Vector__XXX
+ SG_ YAW_RATE m1 : 8|16@1- (0.01,0) [-300|300] "deg/s" Vector__XXX
+ SG_ LAT_ACCEL m1 : 24|16@1- (0.01,0) [-50|50] "m/s^2" Vector__XXX
+ SG_ SPEED m2 : 8|16@1+ (0.01,0) [0|300] "km/h" Vector__XXX
+ SG_ STEER_ANGLE m2 : 24|16@1- (0.1,0) [-800|800] "deg" Vector__XXX
+ SG_ LON_ACCEL m1 : 40|16@1- (0.01,0) [-50|50] "m/s^2" Vector__XXX
+ SG_ TEMP m3 : 8|8@1+ (1,-40) [-40|215] "" Vector__XXX
+ SG_ CHECKSUM : 56|8@1+ (1,0) [0|255] "" Vector__XXX
+BO_ 769 EPS_MUX: 8 CAR
+ SG_ SEL M : 7|8@0+ (1,0) [0|255] "" Vector__XXX
+ SG_ EPS_TORQUE m16 : 15|16@0- (0.01,0) [-100|100] "N*m" Vector__XXX
+ SG_ DRIVER_TORQUE m16 : 31|16@0- (0.01,0) [-100|100] "N*m" Vector__XXX
+ SG_ EPS_ANGLE m17 : 15|16@0- (0.1,0) [-800|800] "deg" Vector__XXX
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_ "GenMsgCycleTime" BO_ 768 10;
+BA_ "GenMsgCycleTime" BO_ 769 10;
+VAL_ 768 PAGE 1 "DYNAMICS" 2 "MOTION" 5 "EMPTY";
+SG_MUL_VAL_ 768 LON_ACCEL PAGE 1-2;
+'''
+MUX_MAP = '''
+[messages.CHASSIS]
+counter = "COUNTER"
+checksum = "CHECKSUM"
+checksum_algorithm = "lateral_can"
+[messages.EPS_MUX]
+counter = false
+checksum = false
+[roles.yaw_rate]
+signal = "CHASSIS.YAW_RATE"
+unit = "deg/s"
+timeout = 0.05
+[roles.lat_accel]
+signal = "CHASSIS.LAT_ACCEL"
+unit = "m/s^2"
+timeout = 0.05
+[roles.lon_accel]            # on pages 1 and 2 in the DBC; read from page 2 only
+signal = "CHASSIS.LON_ACCEL"
+unit = "m/s^2"
+timeout = 0.05
+multiplexer_ids = 2
+[roles.speed]
+signal = "CHASSIS.SPEED"
+unit = "km/h"
+timeout = 0.05
+[roles.steer_angle]
+signal = "CHASSIS.STEER_ANGLE"
+unit = "deg"
+timeout = 0.05
+[roles.eps_torque]
+signal = "EPS_MUX.EPS_TORQUE"
+unit = "N*m"
+timeout = 0.05
+[roles.driver_torque]
+signal = "EPS_MUX.DRIVER_TORQUE"
+unit = "N*m"
+timeout = 0.05
+'''
+
+
+@pytest.fixture(scope="module")
+def mux_interface():
+    db = cantools.database.load_string(MUX_DBC)
+    return db, parse_signal_map(tomllib.loads(MUX_MAP), db)
+
+
+@pytest.fixture
+def mux_codec(mux_interface):
+    return Codec(*mux_interface)
+
+
+def chassis(codec, **values):
+    return codec.encode_signals("CHASSIS", values).frame
+
+
+def test_multiplexed_roles_come_from_their_pages_only(mux_codec):
+    c, s = mux_codec, mux_codec.store
+    assert c.decode(chassis(c, PAGE=1, YAW_RATE=12.5, LAT_ACCEL=2.0, LON_ACCEL=3.0), 0.00) == (True, None, "CHASSIS")
+    assert s.value("yaw_rate") == pytest.approx(12.5 * DEG) and s.value("lat_accel") == pytest.approx(2.0)
+    assert math.isnan(s.value("lon_accel")) and math.isnan(s.value("speed"))     # page 1: not theirs
+    assert c.decode(chassis(c, PAGE=2, SPEED=54.0, STEER_ANGLE=-20.0, LON_ACCEL=1.5), 0.01).accepted
+    assert s.value("speed") == pytest.approx(15.0) and s.value("steer_angle") == pytest.approx(-20.0 * DEG)
+    assert s.value("lon_accel") == pytest.approx(1.5) and s.time("lon_accel") == 0.01
+    assert s.time("yaw_rate") == 0.00 and s.value("yaw_rate") == pytest.approx(12.5 * DEG)  # untouched
+    # pages 3 (a signal nobody maps) and 5 (defined by the value table only): clean, nothing stored
+    before = list(s.values), list(s.times)
+    assert c.decode(chassis(c, PAGE=3, TEMP=80.0), 0.02) == (True, None, "CHASSIS")
+    assert c.decode(chassis(c, PAGE=5), 0.03) == (True, None, "CHASSIS")
+    assert (list(s.values), list(s.times)) == before
+    assert c.stats("CHASSIS") == (4, {"format": 0, "dlc": 0, "checksum": 0, "counter": 0, "multiplexer": 0}, {}, 0)
+
+
+def test_unknown_multiplexer_value_is_discarded_counted_and_faults(mux_interface, mux_codec):
+    db, c, s = mux_interface[0], mux_codec, mux_codec.store
+    c.decode(chassis(c, PAGE=1, YAW_RATE=1.0), 0.0)
+    before = list(s.values), list(s.times)
+    for i, page in enumerate((0, 4, 6, 7, 15)):
+        unknown = chassis(c, PAGE=page)    # counter and checksum right: only the page is wrong
+        with pytest.raises(cantools.database.DecodeError):
+            db.get_message_by_name("CHASSIS").decode(unknown.data)
+        assert c.decode(unknown, 0.01 * (i + 1)) == (False, "multiplexer", "CHASSIS")
+    assert (list(s.values), list(s.times)) == before
+    st = c.stats("CHASSIS")
+    assert st.rejected["multiplexer"] == 5 and st.accepted == 1 and c.faulted("CHASSIS")
+    # the counter ran on through the discarded frames: the next page-1 frame is in sequence
+    assert c.decode(chassis(c, PAGE=1, YAW_RATE=2.0), 0.06) == (True, None, "CHASSIS")
+    assert not c.faulted("CHASSIS") and s.value("yaw_rate") == pytest.approx(2.0 * DEG)
+    # the raw path (emulators) refuses it the same way instead of letting cantools raise
+    assert c.decode_signals(chassis(c, PAGE=9), 0.07) == ((False, "multiplexer", "CHASSIS"), None)
+    assert c.decode_signals(chassis(c, PAGE=2, SPEED=10.0), 0.08)[1]["SPEED"] == 10.0
+    with pytest.raises(KeyError, match="not in this page"):
+        c.encode_signals("CHASSIS", {"PAGE": 2, "YAW_RATE": 1.0})
+
+
+def test_motorola_multiplexer(mux_interface, mux_codec):
+    db, c, s = mux_interface[0], mux_codec, mux_codec.store
+    eps = db.get_message_by_name("EPS_MUX")
+    assert c.decode(frame(769, eps.encode({"SEL": 16, "EPS_TORQUE": 1.25, "DRIVER_TORQUE": -0.5})), 0.0).accepted
+    assert (s.value("eps_torque"), s.value("driver_torque")) == (pytest.approx(1.25), pytest.approx(-0.5))
+    assert c.decode(frame(769, eps.encode({"SEL": 17, "EPS_ANGLE": 90.0})), 0.01) == (True, None, "EPS_MUX")
+    assert s.value("eps_torque") == pytest.approx(1.25) and s.time("eps_torque") == 0.0   # page 17: untouched
+    assert c.decode(frame(769, bytes([18]) + bytes(7)), 0.02) == (False, "multiplexer", "EPS_MUX")
+
+
+def test_multiplexed_encode_and_decode_agree_with_cantools(mux_interface):
+    db, smap = mux_interface
+    codec = Codec(db, smap)
+    rng = random.Random(5)
+    t = 0.0
+    for name in smap.input_messages:
+        msg = db.get_message_by_name(name)
+        spec = smap.messages[name]
+        for _ in range(400):
+            page = rng.choice(sorted(spec.multiplexer_ids))
+            values = {spec.multiplexer: page}
+            for s in msg.signals:
+                if s.multiplexer_ids is not None and page in s.multiplexer_ids:
+                    raw = rng.randrange(-(1 << (s.length - 1)), 1 << (s.length - 1)) if s.is_signed \
+                        else rng.randrange(1 << s.length)
+                    values[s.name] = raw * s.scale + s.offset
+            counter = rng.randrange(16)
+            ours = bytes(codec.encode_signals(name, values, counter=counter).frame.data)
+            framing = {}
+            if spec.counter:
+                framing = {spec.counter: counter, spec.checksum: ours[7]}
+            assert ours == msg.encode({**values, **framing}, strict=False), (name, values)
+            decoded = msg.decode(ours, decode_choices=False, allow_excess=False)
+            t += 1.0
+            before = list(codec.store.times)
+            assert codec.decode(frame(msg.frame_id, ours), t).accepted
+            for role in (r for r in smap.roles.values() if r.message == name):
+                i = codec.store.index[role.name]
+                on_page = role.multiplexer_ids is None or page in role.multiplexer_ids
+                total = sum(decoded[s] for s in role.signals) if on_page else None
+                if on_page and role.range[0] <= total <= role.range[1]:
+                    assert codec.store.times[i] == t
+                    assert codec.store.values[i] == pytest.approx(total * role.scale, rel=1e-12, abs=1e-15)
+                else:
+                    assert codec.store.times[i] == before[i]

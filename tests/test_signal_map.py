@@ -5,6 +5,7 @@ import re
 import tomllib
 from pathlib import Path
 
+import cantools
 import pytest
 
 from lateral_can.can.signal_map import (INPUT_ROLES, OUTPUT_ROLES, SignalMapError, load_database, load_interface,
@@ -182,3 +183,76 @@ def test_map_file_errors_carry_the_path(tmp_path):
     p.write_text("[map\n")
     with pytest.raises(SignalMapError, match=r"bad\.map\.toml: "):
         load_interface(p)
+
+
+# ---- multiplexed messages
+
+from test_codec import MUX_DBC, MUX_MAP  # noqa: E402  (the DBC and map the codec tests use)
+
+
+@pytest.fixture(scope="module")
+def mux_db():
+    return cantools.database.load_string(MUX_DBC)
+
+
+def test_multiplexed_roles_resolve_their_pages(mux_db):
+    smap = parse(MUX_MAP, mux_db)
+    chassis = smap.messages["CHASSIS"]
+    assert (chassis.multiplexer, chassis.multiplexer_ids) == ("PAGE", frozenset({1, 2, 3, 5}))  # 5: value table
+    assert smap.messages["EPS_MUX"].multiplexer_ids == frozenset({16, 17})
+    r = smap.roles
+    assert (r["yaw_rate"].multiplexer_ids, r["speed"].multiplexer_ids, r["lon_accel"].multiplexer_ids) == \
+        ((1,), (2,), (2,))
+    default = parse(MUX_MAP.replace("multiplexer_ids = 2\n", ""), mux_db)
+    assert default.roles["lon_accel"].multiplexer_ids == (1, 2)       # every page of the signal
+    assert load_interface(OUR_MAP)[1].roles["yaw_rate"].multiplexer_ids is None
+    assert load_interface(OUR_MAP)[1].messages["STEERING"].multiplexer is None
+
+
+CHASSIS = '[messages.CHASSIS]\ncounter = "COUNTER"\nchecksum = "CHECKSUM"\nchecksum_algorithm = "lateral_can"\n'
+
+
+@pytest.mark.parametrize("text,pattern", [
+    (CHASSIS + '[roles.lon_accel]\nsignal = "CHASSIS.LON_ACCEL"\nunit = "m/s^2"\ntimeout = 0.05\nmultiplexer_ids = [2, 3]\n',
+     r"roles\.lon_accel\.multiplexer_ids: 3: not a page of the signal\(s\) in the DBC; they are under 1, 2"),
+    (CHASSIS + '[roles.lon_accel]\nsignal = "CHASSIS.LON_ACCEL"\nunit = "m/s^2"\ntimeout = 0.05\nmultiplexer_ids = "2"\n',
+     r"roles\.lon_accel\.multiplexer_ids: must be a page number or a list of them, got '2'"),
+    (CHASSIS + '[roles.yaw_rate]\nsignal = "CHASSIS.YAW_RATE"\nunit = "deg/s"\n',
+     r"roles\.yaw_rate\.timeout: required for a multiplexed signal: how often page\(s\) 1 of CHASSIS arrive"),
+    (CHASSIS + '[roles.path_quality]\nsignal = "CHASSIS.PAGE"\ntimeout = 0.05\n',
+     r"roles\.path_quality\.signal: CHASSIS\.PAGE is the multiplexer; bind the signals under it"),
+    (CHASSIS + '[roles.yaw_rate]\nsignal = ["CHASSIS.YAW_RATE", "CHASSIS.SPEED"]\nunit = "raw"\ntimeout = 0.05\n',
+     r"roles\.yaw_rate\.signal: the summed signals share no multiplexer page"),
+    ('[outputs.torque_request]\nsignal = "EPS_MUX.EPS_TORQUE"\nunit = "N*m"\n'
+     '[outputs.request_active]\nsignal = "EPS_MUX.SEL"\n',
+     r"outputs\.torque_request\.signal: EPS_MUX is multiplexed; outputs cannot be"),
+])
+def test_multiplexed_map_errors_name_the_key(mux_db, text, pattern):
+    assert re.search(pattern, error(text, mux_db))
+
+
+def test_multiplexer_ids_only_under_a_multiplexer(our_db):
+    msg = error(FRAMING + '[roles.yaw_rate]\nsignal = "VEHICLE_DYNAMICS.YAW_RATE"\nunit = "deg/s"\n'
+                          'multiplexer_ids = 1\n', our_db)
+    assert "roles.yaw_rate.multiplexer_ids: only for signals under a multiplexer; VEHICLE_DYNAMICS has none" in msg
+
+
+@pytest.mark.parametrize("edits,pattern", [
+    ([(" SG_ COUNTER : 4|4", " SG_ COUNTER m1 : 4|4")],
+     r"messages\.CHASSIS\.counter: CHASSIS\.COUNTER must be in every frame, not the multiplexer or under it"),
+    ([(" SG_ PAGE M : 0|4@1+ (1,0)", " SG_ PAGE M : 0|4@1+ (2,0)")],
+     r"messages\.CHASSIS: CHASSIS\.PAGE: the multiplexer must be an unsigned raw integer"),
+    ([(' SG_ TEMP m3 : 8|8@1+ (1,-40) [-40|215] "" Vector__XXX',       # TEMP: a multiplexer on page 3
+       ' SG_ TEMP m3M : 8|8@1+ (1,0) [0|255] "" Vector__XXX\n SG_ SUB m1 : 16|8@1+ (1,0) [0|255] "" Vector__XXX'),
+      ("SG_MUL_VAL_ 768 LON_ACCEL PAGE 1-2;",
+       "SG_MUL_VAL_ 768 LON_ACCEL PAGE 1-2;\nSG_MUL_VAL_ 768 SUB TEMP 1-1;\nSG_MUL_VAL_ 768 TEMP PAGE 3-3;")],
+     r"messages\.CHASSIS: CHASSIS: only one multiplexer level is supported; it has PAGE, TEMP"),
+])
+def test_unsupported_multiplexing_is_refused(edits, pattern):
+    text = MUX_DBC
+    for old, new in edits:
+        assert text.count(old) == 1
+        text = text.replace(old, new)
+    db = cantools.database.load_string(text, strict=False)
+    assert re.search(pattern, error(CHASSIS + '[roles.lon_accel]\nsignal = "CHASSIS.LON_ACCEL"\nunit = "m/s^2"\n'
+                                              'timeout = 0.05\n', db))

@@ -12,10 +12,13 @@ the live service, replay and tests share it.  Only mapped IDs are decoded (``ids
    not verify, or whose counter is not the previous + 1 (mod 2^bits; the first frame,
    and the first after a silence longer than the message timeout, is accepted and
    resynchronises, as in opendbc) is discarded and counted per message and reason;
+   so is a frame of a multiplexed message whose multiplexer value is not a page the
+   DBC defines (``multiplexer``; cantools would raise on it);
 4. each role's summed value is checked against its plausible range (the DBC min/max
    unless the map gives one; cantools does not check ranges, cantools #634) and for
    being finite: a failing value is counted and its role not updated, so it goes
-   stale; the frame's other roles are stored.
+   stale; the frame's other roles are stored.  A role under a multiplexer is read only
+   from frames of its pages; other pages leave it untouched.
 
 Each message keeps a run of bad frames (rejected, or with a dropped value), reset by a
 clean frame, for a supervisor that faults after N in a row (panda's 5: ``bad_limit``).
@@ -24,7 +27,8 @@ Fast path: the signal layout (start bit, length, byte order, sign, scale, offset
 from the pre-resolved cantools ``Message`` objects, and for each message one small
 function is generated at construction that reads the frame as one integer and shifts
 every mapped signal out with its constants inlined (no per-call masks, dicts or choice
-lookups).  The results equal ``Message.decode(decode_choices=False, scaling=True,
+lookups); for a multiplexed message it first reads the multiplexer and branches on the
+page, so messages without one run the same code as before.  The results equal ``Message.decode(decode_choices=False, scaling=True,
 allow_excess=False)`` and ``Message.encode(strict=False)`` (the tests check both);
 cantools' generic decode costs about 4 us a frame here, which would leave no room for
 the checks.
@@ -47,7 +51,7 @@ import can
 from cantools.database.can import Database, Message, Signal
 
 from .checksums import REGISTRY as CHECKSUMS
-from .signal_map import OUTPUT_ROLES, SignalMap, raw_range
+from .signal_map import OUTPUT_ROLES, MessageSpec, SignalMap, raw_range
 
 __all__ = [
     "Codec",
@@ -66,9 +70,10 @@ FORMAT = "format"
 DLC = "dlc"
 CHECKSUM = "checksum"
 COUNTER = "counter"
+MULTIPLEXER = "multiplexer"
 RANGE = "range"
 NONFINITE = "nonfinite"
-FRAME_REASONS = (FORMAT, DLC, CHECKSUM, COUNTER)
+FRAME_REASONS = (FORMAT, DLC, CHECKSUM, COUNTER, MULTIPLEXER)
 VALUE_REASONS = (RANGE, NONFINITE)
 REASONS = (ERROR_FRAME, UNMAPPED) + FRAME_REASONS + VALUE_REASONS
 
@@ -102,7 +107,7 @@ class RoleValue(NamedTuple):
 
 class MessageStats(NamedTuple):
     accepted: int
-    rejected: Mapping[str, int]        # frame reason -> count
+    rejected: Mapping[str, int]        # frame reason -> count ("multiplexer" only if multiplexed)
     value_rejects: Mapping[str, int]   # "role:reason" -> count
     consecutive_bad: int
 
@@ -210,10 +215,15 @@ def _field(sig: Signal, length: int) -> _Field:
                   sig.scale, sig.offset, float_fmt)
 
 
+def _raw_expr(f: _Field) -> str:
+    """Python expression of a signal's unsigned raw bits from ``le`` / ``be``."""
+    src = "be" if f.big_endian else "le"
+    return f"(({src} >> {f.shift}) & {f.mask:#x})" if f.shift else f"({src} & {f.mask:#x})"
+
+
 def _physical_expr(f: _Field) -> str:
     """Python expression of a signal's physical value (DBC units) from ``le`` / ``be``."""
-    src = "be" if f.big_endian else "le"
-    raw = f"(({src} >> {f.shift}) & {f.mask:#x})" if f.shift else f"({src} & {f.mask:#x})"
+    raw = _raw_expr(f)
     if f.float_fmt is not None:
         raw = f"_unpack({f.float_fmt!r}, {raw}.to_bytes({f.mask.bit_length() // 8}, 'little'))[0]"
     elif f.sign_bit:
@@ -237,30 +247,41 @@ class _RxRole(NamedTuple):
     k: float                      # SI per DBC unit
     values: Mapping[int, int] | None
     default: int | None
+    pages: tuple[int, ...] | None  # multiplexer values it is read from; None: every frame
 
 
-def _decoder(message: str, roles: Sequence[_RxRole]) -> Callable:
-    """``f(data, values, times, t, reject) -> None or reason``: stores every role of one frame."""
-    fields = [f for r in roles for f in r.fields]
+def _decoder(roles: Sequence[_RxRole], mux: _Field | None = None, pages: frozenset[int] = frozenset()) -> Callable:
+    """``f(data, values, times, t, reject) -> None or reason``: stores every role of one frame;
+    with a multiplexer ``mux``, a frame whose value is not in ``pages`` stores nothing and
+    returns ``MULTIPLEXER``."""
+    fields = [f for r in roles for f in r.fields] + ([mux] if mux else [])
     lines = [f"def decode_roles(data, values, times, t, reject):"]
     if any(not f.big_endian for f in fields):
         lines.append("    le = _from_bytes(data, 'little')")
     if any(f.big_endian for f in fields):
         lines.append("    be = _from_bytes(data, 'big')")
-    lines.append("    bad = None")
     ns: dict = {}
+    if mux is not None:
+        ns["_PAGES"], ns["_MULTIPLEXER"] = pages, MULTIPLEXER
+        lines.append(f"    page = {_raw_expr(mux)}")
+        lines.append("    if page not in _PAGES:")
+        lines.append("        return _MULTIPLEXER")
+    lines.append("    bad = None")
     for j, r in enumerate(roles):
-        lines.append(f"    v = {' + '.join(_physical_expr(f) for f in r.fields)}  # {r.name}")
+        block = [f"v = {' + '.join(_physical_expr(f) for f in r.fields)}  # {r.name}"]
         if r.values is not None:
             ns[f"_T{j}"], ns[f"_D{j}"] = r.values, r.default
-            lines.append(f"    if {r.lo!r} <= v <= {r.hi!r} and (c := _T{j}.get(round(v), _D{j})) is not None:")
-            lines.append(f"        values[{r.index}] = c")
+            block.append(f"if {r.lo!r} <= v <= {r.hi!r} and (c := _T{j}.get(round(v), _D{j})) is not None:")
+            block.append(f"    values[{r.index}] = c")
         else:
-            lines.append(f"    if {r.lo!r} <= v <= {r.hi!r}:")
-            lines.append(f"        values[{r.index}] = {'v' if r.k == 1 else f'v * {r.k!r}'}")
-        lines.append(f"        times[{r.index}] = t")
-        lines.append("    else:")
-        lines.append(f"        bad = reject({j}, v)")
+            block.append(f"if {r.lo!r} <= v <= {r.hi!r}:")
+            block.append(f"    values[{r.index}] = {'v' if r.k == 1 else f'v * {r.k!r}'}")
+        block += [f"    times[{r.index}] = t", "else:", f"    bad = reject({j}, v)"]
+        if r.pages is not None:
+            ns[f"_P{j}"] = frozenset(r.pages)
+            lines.append(f"    if page == {r.pages[0]}:" if len(r.pages) == 1 else f"    if page in _P{j}:")
+            block = ["    " + line for line in block]
+        lines += ["    " + line for line in block]
     lines.append("    return bad")
     return _compile("decode_roles", "\n".join(lines), ns)
 
@@ -323,9 +344,10 @@ class _Rx:
 
     __slots__ = ("name", "frame_id", "extended", "fd", "dlc", "ck_byte", "ck", "cnt_byte", "cnt_shift",
                  "cnt_mask", "gap", "last_counter", "last_t", "roles", "decode_roles", "accepted",
-                 "rejected", "value_rejects", "consecutive_bad", "results", "reject")
+                 "rejected", "value_rejects", "consecutive_bad", "results", "clean", "reject", "reasons")
 
-    def __init__(self, msg: Message, roles: tuple[_RxRole, ...], gap: float) -> None:
+    def __init__(self, msg: Message, roles: tuple[_RxRole, ...], gap: float, multiplexer: str | None,
+                 pages: frozenset[int]) -> None:
         self.name = msg.name
         self.frame_id = msg.frame_id
         self.extended = msg.is_extended_frame
@@ -338,9 +360,11 @@ class _Rx:
         self.cnt_mask = 0
         self.gap = gap
         self.roles = roles
-        self.decode_roles = _decoder(msg.name, roles)
+        mux = _field(msg.get_signal_by_name(multiplexer), msg.length) if multiplexer else None
+        self.decode_roles = _decoder(roles, mux, pages)
+        self.reasons = FRAME_REASONS if mux else tuple(r for r in FRAME_REASONS if r != MULTIPLEXER)
         self.results = {r: DecodeResult(r in VALUE_REASONS, r, msg.name) for r in FRAME_REASONS + VALUE_REASONS}
-        self.results[None] = DecodeResult(True, None, msg.name)
+        self.clean = self.results[None] = DecodeResult(True, None, msg.name)
         self.reject = self._reject_value
         self.reset()
 
@@ -348,7 +372,7 @@ class _Rx:
         self.last_counter = -1
         self.last_t = -math.inf
         self.accepted = 0
-        self.rejected = dict.fromkeys(FRAME_REASONS, 0)
+        self.rejected = dict.fromkeys(self.reasons, 0)
         self.value_rejects: dict[str, int] = {}
         self.consecutive_bad = 0
 
@@ -363,7 +387,7 @@ class _Tx:
     """Transmit plan of one message: generated field encoder, counter, checksum."""
 
     __slots__ = ("name", "frame_id", "extended", "fd", "dlc", "encode_fields", "params", "defaults",
-                 "cnt", "counter", "ck_byte", "ck")
+                 "cnt", "counter", "ck_byte", "ck", "multiplexer", "pages")
 
     def __init__(self, msg: Message, counter: str | None, checksum: str | None, algorithm: str | None,
                  params: Sequence[str], fields: Sequence[_TxField], constants: Mapping[str, float],
@@ -388,6 +412,8 @@ class _Tx:
         self.counter = 0
         self.ck_byte = -1
         self.ck = None
+        self.multiplexer: str | None = None   # raw plans of a multiplexed message: its multiplexer
+        self.pages: dict[int, _Tx] = {}       # and a plan per page (this one: no page's signals)
         if checksum:
             alg = CHECKSUMS[algorithm]
             self.ck_byte = alg.byte_index(n)
@@ -461,7 +487,7 @@ class Codec:
         roles = tuple(
             _RxRole(index[r.name], r.name, tuple(_field(msg.get_signal_by_name(s), msg.length) for s in r.signals),
                     r.range[0] - 1e-9 * (1.0 + abs(r.range[0])), r.range[1] + 1e-9 * (1.0 + abs(r.range[1])),
-                    r.scale, r.values, r.default)
+                    r.scale, r.values, r.default, r.multiplexer_ids)
             for r in self.map.roles.values() if r.message == msg.name)
         rx = self._new_rx(msg, roles)
         self._rx[msg.frame_id] = rx
@@ -471,7 +497,7 @@ class Codec:
         spec = self.map.messages[msg.name]
         timeouts = [self.map.roles[r.name].timeout for r in roles]
         gap = spec.timeout if spec.timeout is not None else min(timeouts, default=math.inf)
-        rx = _Rx(msg, roles, gap)
+        rx = _Rx(msg, roles, gap, spec.multiplexer, spec.multiplexer_ids)
         if spec.checksum:
             alg = CHECKSUMS[spec.checksum_algorithm]
             rx.ck_byte = alg.byte_index(msg.length)
@@ -500,6 +526,8 @@ class Codec:
         return tx
 
     def _raw_plan(self, name: str) -> _Tx:
+        """Every signal of ``name`` but counter and checksum; for a multiplexed message, the
+        signals outside pages, with a plan per page in ``pages`` (sharing this one's counter)."""
         tx = self._raw_tx.get(name)
         if tx is None:
             spec = self.map.messages.get(name)
@@ -507,12 +535,24 @@ class Codec:
                 raise KeyError(f"message {name!r} is not in the signal map {self.map.name!r}")
             msg = self.db.get_message_by_name(name)
             sigs = [s for s in msg.signals if s.name not in (spec.counter, spec.checksum)]
-            fields = [_TxField(s.name, _field(s, msg.length), *raw_range(s), 1.0) for s in sigs]
-            defaults = {s.name: spec.constants.get(s.name, 0.0) for s in sigs}
-            tx = _Tx(msg, spec.counter, spec.checksum, spec.checksum_algorithm, [s.name for s in sigs], fields,
-                     {}, defaults)
+            tx = self._signals_tx(msg, spec, [s for s in sigs if s.multiplexer_ids is None])
+            if spec.multiplexer is not None:
+                tx.multiplexer = spec.multiplexer
+                tx.defaults[spec.multiplexer] = spec.constants.get(spec.multiplexer, min(spec.multiplexer_ids))
+                tx.pages = {page: self._signals_tx(msg, spec, [s for s in sigs if s.multiplexer_ids is None
+                                                                or page in s.multiplexer_ids])
+                            for page in spec.multiplexer_ids}
+                for page, page_tx in tx.pages.items():
+                    page_tx.defaults[spec.multiplexer] = page
             self._raw_tx[name] = tx
         return tx
+
+    @staticmethod
+    def _signals_tx(msg: Message, spec: MessageSpec, sigs: Sequence[Signal]) -> _Tx:
+        fields = [_TxField(s.name, _field(s, msg.length), *raw_range(s), 1.0) for s in sigs]
+        defaults = {s.name: spec.constants.get(s.name, 0.0) for s in sigs}
+        return _Tx(msg, spec.counter, spec.checksum, spec.checksum_algorithm, [s.name for s in sigs], fields,
+                   {}, defaults)
 
     # ---- decode
 
@@ -530,11 +570,14 @@ class Codec:
             return self._reject(rx, reason)
         store = self.store
         bad = rx.decode_roles(msg.data, store.values, store.times, t, rx.reject)
-        rx.accepted += 1
         if bad is None:
+            rx.accepted += 1
             rx.consecutive_bad = 0
-        else:
-            rx.consecutive_bad += 1
+            return rx.clean
+        if bad is MULTIPLEXER:
+            return self._reject(rx, bad)
+        rx.accepted += 1
+        rx.consecutive_bad += 1
         return rx.results[bad]
 
     @staticmethod
@@ -555,6 +598,8 @@ class Codec:
                 return _UNMAPPED_RESULT, None
             rx = self._raw_rx[msg.arbitration_id] = self._new_rx(self.db.get_message_by_name(name), ())
         reason = _frame_reason(rx, msg, t)
+        if reason is None:
+            reason = rx.decode_roles(msg.data, (), (), t, None)  # no roles: the multiplexer check only
         if reason is not None:
             return self._reject(rx, reason), None
         rx.accepted += 1
@@ -589,15 +634,24 @@ class Codec:
         """Any message of the map from DBC-unit signal values (for emulators, fault injection
         and tests): missing signals take the map's constants or 0; the counter is the
         message's next (or ``counter``) and the checksum is computed.  Values are clamped to
-        what the bits hold only, so an out-of-range value can be sent on purpose."""
-        tx = self._raw_plan(message)
+        what the bits hold only, so an out-of-range value can be sent on purpose.  A
+        multiplexed message sends the page its multiplexer value selects (default: the map's
+        constant or the lowest page); a value that is no page of the DBC sends the signals
+        outside pages only, as a fault to inject."""
+        lead = tx = self._raw_plan(message)
+        if lead.multiplexer is not None:
+            tx = lead.pages.get(values.get(lead.multiplexer, lead.defaults[lead.multiplexer]), lead)
+            tx.counter = lead.counter
         for name in values:
             if name not in tx.defaults:
-                raise KeyError(f"{message}.{name}: not a signal to set (counter and checksum are automatic)")
+                raise KeyError(f"{message}.{name}: not a signal to set (counter and checksum are automatic"
+                               f"{'; or not in this page' if lead.multiplexer else ''})")
         if counter is not None and tx.cnt is not None:
             tx.counter = counter & tx.cnt.mask
         le, be, clamped = tx.encode_fields(*[values.get(p, tx.defaults[p]) for p in tx.params])
-        return self._finish(tx, le, be, clamped, t)
+        encoded = self._finish(tx, le, be, clamped, t)
+        lead.counter = tx.counter
+        return encoded
 
     def set_tx_counter(self, message: str, value: int) -> None:
         """The counter the next output frame of ``message`` carries."""

@@ -11,6 +11,16 @@ inverse conversion.  The map is checked against its DBC when it is loaded: every
 one byte and a checksum where its algorithm puts it.  Errors name the key and the
 allowed values; see docs/vehicle_interface.md for the format.
 
+Multiplexed messages (one level: one multiplexer signal at the root, as cantools
+models it): a role may bind signals that live under multiplexer values ("pages"); it
+takes its value only from frames of the pages in ``multiplexer_ids`` (default: every
+page its multiplexed signals share), and it needs its own ``timeout`` because how
+often a page arrives is not in the DBC.  The message's defined pages (the DBC's page
+ids and the multiplexer's value table, as cantools decodes them) are in
+``MessageSpec.multiplexer_ids``; the codec discards frames of any other page.  The
+multiplexer, counter and checksum must be unsigned raw integers outside any page;
+outputs cannot be multiplexed, and container messages are not supported.
+
 SI value of a role = factor * to_si(unit) * (sum of the DBC's physical values).
 """
 
@@ -140,6 +150,7 @@ class RoleSpec:
     range: tuple[float, float]   # plausible DBC-unit range of the summed value
     values: Mapping[int, int] | None = None  # enum translation, car code -> our code
     default: int | None = None   # code for car codes not in `values` (None: reject them)
+    multiplexer_ids: tuple[int, ...] | None = None  # pages it is read from (None: every frame)
 
 
 @dataclass(frozen=True)
@@ -168,6 +179,8 @@ class MessageSpec:
     period: float | None = None     # s, from the map or the DBC's GenMsgCycleTime
     timeout: float | None = None    # s, for the counter gap and the roles' default
     constants: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
+    multiplexer: str | None = None            # the multiplexer signal of a multiplexed message
+    multiplexer_ids: frozenset[int] = frozenset()  # the pages the DBC defines (empty if not multiplexed)
 
 
 @dataclass(frozen=True)
@@ -321,7 +334,7 @@ def _byte_slot(sig: Signal) -> tuple[int, int] | None:
 
 _MAP_KEYS = ("name", "dbc", "dbc_strict", "description")
 _MESSAGE_KEYS = ("counter", "checksum", "checksum_algorithm", "dlc", "period", "timeout", "constants")
-_ROLE_KEYS = ("signal", "unit", "factor", "timeout", "range", "values", "default")
+_ROLE_KEYS = ("signal", "unit", "factor", "timeout", "range", "values", "default", "multiplexer_ids")
 _OUTPUT_KEYS = ("signal", "unit", "factor", "range")
 
 
@@ -372,6 +385,9 @@ def parse_signal_map(data: Mapping[str, Any], db: Database, source: str = "",
         outputs[role] = OutputSpec(role, msg.name, sig.name, unit.name, factor, factor * unit.to_si, rng)
     if ("torque_request" in outputs) != ("request_active" in outputs):
         raise c.fail("outputs", "torque_request and request_active go together (the EPS needs both)")
+    for o in outputs.values():
+        if c.message(o.message, f"outputs.{o.name}").is_multiplexed():
+            raise c.fail(f"outputs.{o.name}.signal", f"{o.message} is multiplexed; outputs cannot be")
     if len(set(groups.values())) != len(groups):
         raise c.fail("outputs", "the torque and status outputs need separate messages")
     output_messages = set(groups.values())
@@ -411,8 +427,9 @@ def parse_signal_map(data: Mapping[str, Any], db: Database, source: str = "",
         for _, s in resolved:
             if s.name in (mspec.counter, mspec.checksum):
                 raise c.fail(f"{key}.signal", f"{msg.name}.{s.name} is the message's counter or checksum")
-            if s.is_multiplexer or s.multiplexer_ids:
-                raise c.fail(f"{key}.signal", f"{msg.name}.{s.name}: multiplexed signals are not supported")
+            if s.is_multiplexer:
+                raise c.fail(f"{key}.signal", f"{msg.name}.{s.name} is the multiplexer; bind the signals under it")
+        pages = _role_pages(c, mspec, [s for _, s in resolved], spec, key)
         quantity = INPUT_ROLES[role]
         unit = c.unit(spec.get("unit", "none" if quantity == ENUM else None), f"{key}.unit", quantity, resolved)
         factor = c.number(spec.get("factor", 1.0), f"{key}.factor", nonzero=True)
@@ -437,13 +454,16 @@ def parse_signal_map(data: Mapping[str, Any], db: Database, source: str = "",
             rng = (sum(p[0] for p in parts), sum(p[1] for p in parts))
         if "timeout" in spec:
             timeout = c.number(spec["timeout"], f"{key}.timeout", positive=True)
+        elif pages is not None:
+            raise c.fail(f"{key}.timeout", f"required for a multiplexed signal: how often page(s) "
+                                           f"{_choices(map(str, pages))} of {msg.name} arrive is not in the DBC")
         elif mspec.timeout is not None:
             timeout = mspec.timeout
         else:
             raise c.fail(f"{key}.timeout", f"required: {msg.name} has no cycle time in the DBC and no "
                                            f"messages.{msg.name}.period or .timeout")
         roles[role] = RoleSpec(role, msg.name, tuple(s.name for _, s in resolved), unit.name, factor,
-                               factor * unit.to_si, timeout, rng, values, default)
+                               factor * unit.to_si, timeout, rng, values, default, pages)
 
     for mname in output_messages:
         if mname not in messages:
@@ -475,9 +495,52 @@ def _values(c: _Checker, table: Any, key: str) -> dict[int, int]:
     return out
 
 
+def _role_pages(c: _Checker, mspec: MessageSpec, sigs: list[Signal], spec: dict, key: str) -> tuple[int, ...] | None:
+    """The pages a role is read from: ``multiplexer_ids`` (checked against the DBC) or every
+    page its multiplexed signals share; None for a role outside any page."""
+    shared = None
+    for s in sigs:
+        if s.multiplexer_ids is not None:
+            ids = set(s.multiplexer_ids)
+            shared = ids if shared is None else shared & ids
+    if "multiplexer_ids" not in spec:
+        if shared is not None and not shared:
+            raise c.fail(f"{key}.signal", "the summed signals share no multiplexer page")
+        return None if shared is None else tuple(sorted(shared))
+    ikey = f"{key}.multiplexer_ids"
+    if shared is None:
+        raise c.fail(ikey, f"only for signals under a multiplexer; {mspec.name} "
+                           + ("has none" if mspec.multiplexer is None else "has these outside any page"))
+    raw = spec["multiplexer_ids"]
+    raw = raw if isinstance(raw, list) else [raw]
+    if not raw or any(isinstance(i, bool) or not isinstance(i, int) for i in raw):
+        raise c.fail(ikey, f"must be a page number or a list of them, got {spec['multiplexer_ids']!r}")
+    outside = sorted(set(raw) - shared)
+    if outside:
+        raise c.fail(ikey, f"{_choices(map(str, outside))}: not a page of the signal(s) in the DBC; "
+                           f"they are under {_choices(map(str, sorted(shared)))}")
+    return tuple(sorted(set(raw)))
+
+
+def _multiplexer(c: _Checker, msg: Message, key: str) -> tuple[str | None, frozenset[int]]:
+    """The multiplexer signal and the pages the DBC defines (cantools' decode tree), or (None, {})."""
+    if msg.is_container:
+        raise c.fail(key, f"{msg.name}: container messages are not supported")
+    if not msg.is_multiplexed():
+        return None, frozenset()
+    muxes = [s for s in msg.signals if s.is_multiplexer]
+    if len(muxes) != 1 or muxes[0].multiplexer_ids is not None:
+        raise c.fail(key, f"{msg.name}: only one multiplexer level is supported; it has "
+                          f"{_choices(s.name for s in muxes)}")
+    mux = muxes[0]
+    if mux.is_signed or mux.is_float or mux.scale != 1 or mux.offset != 0:
+        raise c.fail(key, f"{msg.name}.{mux.name}: the multiplexer must be an unsigned raw integer")
+    tree = next(node for node in msg.signal_tree if isinstance(node, dict))
+    return mux.name, frozenset(tree[mux.name])
+
+
 def _message_spec(c: _Checker, msg: Message, spec: dict, key: str) -> MessageSpec:
-    if msg.is_multiplexed() or msg.is_container:
-        raise c.fail(key, f"{msg.name}: multiplexed and container messages are not supported")
+    mux, pages = _multiplexer(c, msg, key)
     counter = spec.get("counter")
     checksum = spec.get("checksum")
     algorithm = spec.get("checksum_algorithm")
@@ -488,6 +551,12 @@ def _message_spec(c: _Checker, msg: Message, spec: dict, key: str) -> MessageSpe
             raise c.fail(f"{key}.{what}", f"{msg.name} has a {default} signal: name it, or set {what} = false")
     counter = None if counter is False else counter
     checksum = None if checksum is False else checksum
+    for what, value in (("counter", counter), ("checksum", checksum)):
+        if isinstance(value, str) and value in names:
+            sig = msg.get_signal_by_name(value)
+            if sig.is_multiplexer or sig.multiplexer_ids is not None:
+                raise c.fail(f"{key}.{what}", f"{msg.name}.{value} must be in every frame, "
+                                              f"not the multiplexer or under it")
     if counter is not None:
         if not isinstance(counter, str):
             raise c.fail(f"{key}.counter", f"must be a signal name or false, got {counter!r}")
@@ -533,7 +602,7 @@ def _message_spec(c: _Checker, msg: Message, spec: dict, key: str) -> MessageSpe
         constants[sname] = value
     return MessageSpec(msg.name, msg.frame_id, msg.length, counter, checksum,
                        algorithm if checksum is not None else None, period, timeout,
-                       MappingProxyType(constants))
+                       MappingProxyType(constants), mux, pages)
 
 
 def load_database(path: str | Path, strict: bool = True) -> Database:
