@@ -32,6 +32,9 @@ SPEC = {
                                                    "BANK_ANGLE": (0.05, True, 12, "deg"),
                                                    "SIDE_SLIP": (0.01, True, 12, "deg"),
                                                    "CURVATURE_EST": (4e-6, True, 16, "1/m")}),
+    "LATERAL_SAFETY": (0x2F1, 50, "LATERAL_CAN", {"LIMITS": (1, False, 12, None), "OVERRIDE": (1, False, 1, None),
+                                                   "REJECTED_FRAMES": (1, False, 8, None),
+                                                   "LATE_TICKS": (1, False, 8, None)}),
 }
 
 
@@ -65,7 +68,7 @@ def test_counter_low_nibble_of_byte_6_and_checksum_byte_7(db):
         # WHEEL_SPEEDS: four 13-bit speeds fill bits 0..51, so its counter is the high nibble.
         assert (c.start, c.length, c.is_signed) == ((52 if m.name == "WHEEL_SPEEDS" else 48), 4, False), m.name
         names = {s.name for s in m.signals}
-        if m.name == "LATERAL_STATUS":
+        if m.name in ("LATERAL_STATUS", "LATERAL_SAFETY"):      # informational: no checksum
             assert "CHECKSUM" not in names
         else:
             k = m.get_signal_by_name("CHECKSUM")
@@ -79,7 +82,7 @@ def test_value_tables(db):
         ("EPS_STATUS", "EPS_STATE"): {0: "OFF", 1: "READY", 2: "ACTIVE", 3: "FAULT", 4: "TEMPORARILY_UNAVAILABLE"},
         ("PATH_ERRORS", "QUALITY"): {0: "NONE", 1: "LOW", 2: "MEDIUM", 3: "HIGH"},
         ("LATERAL_COMMAND", "MODE"): {0: "OFF", 1: "ANGLE", 2: "CASCADE"},
-        ("LATERAL_STATUS", "STATE"): {0: "OFF", 1: "STANDBY", 2: "ANGLE", 3: "CASCADE", 4: "ESTIMATION_ONLY",
+        ("LATERAL_STATUS", "STATE"): {0: "OFF", 1: "READY", 2: "ACTIVE_ANGLE", 3: "ACTIVE_CASCADE", 4: "RAMP_DOWN",
                                       5: "FAULT"},
     }
 
