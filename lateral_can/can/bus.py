@@ -5,22 +5,21 @@ Any python-can interface by its usual names (`interface="socketcan", channel="vc
 (environment `CAN_INTERFACE`, `CAN_CHANNEL`, ... and the config files) unless
 `ignore_config` is set, which a service under a dynamic user should do.
 
-Reception goes through `can.Notifier` bound to the running loop: a bus with a file
-descriptor (socketcan) is read by the loop's reader, no thread; `virtual` hands frames
-over from python-can's thread with `call_soon_threadsafe`.  Either way the callback
-runs on the loop, so the codec and its role store need no lock.
+The link itself (reception on the loop, sending, bus errors, reconnecting) is
+`lateral_can.can.link.BusLink`, re-exported here.
 """
 
 from __future__ import annotations
 
-import asyncio
-import logging
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
 import can
 
-log = logging.getLogger(__name__)
+from .link import BusLink, LinkEvent, LinkParams, LinkState
+
+__all__ = ["BusLink", "BusParams", "LinkEvent", "LinkParams", "LinkState", "bus_opener", "open_bus"]
 
 
 @dataclass(frozen=True)
@@ -34,7 +33,7 @@ class BusParams:
 
 
 def open_bus(params: BusParams, can_filters: list[dict] | None = None) -> can.BusABC:
-    """Open the bus; a bad interface or channel raises can.CanError / ValueError with python-can's message."""
+    """Open the bus; a bad interface or channel raises can.CanError / ValueError / OSError (socketcan: ENODEV)."""
     kwargs: dict = {"fd": params.fd, "receive_own_messages": params.receive_own_messages}
     if params.interface is not None:
         kwargs["interface"] = params.interface
@@ -49,46 +48,6 @@ def open_bus(params: BusParams, can_filters: list[dict] | None = None) -> can.Bu
     return can.Bus(**kwargs)
 
 
-class BusLink:
-    """A bus with its Notifier: frames go to `on_frame(msg)` on the loop; `send` never raises."""
-
-    def __init__(self, bus: can.BusABC, on_frame: Callable[[can.Message], None]) -> None:
-        self.bus = bus
-        self._on_frame = on_frame
-        self._notifier: can.Notifier | None = None
-        self.sent = 0
-        self.send_errors = 0
-        self.receive_errors = 0
-
-    def start(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._notifier = can.Notifier(self.bus, [_Listener(self)], loop=loop)
-
-    def send(self, msg: can.Message) -> bool:
-        """Send without blocking the loop; a full queue or a down interface is counted, not raised."""
-        try:
-            self.bus.send(msg, timeout=0.0)
-        except (can.CanError, OSError) as exc:
-            self.send_errors += 1
-            if self.send_errors in (1, 10, 100) or self.send_errors % 1000 == 0:
-                log.warning("send failed (%d so far): %s", self.send_errors, exc)
-            return False
-        self.sent += 1
-        return True
-
-    def stop(self) -> None:
-        if self._notifier is not None:
-            self._notifier.stop()
-            self._notifier = None
-        self.bus.shutdown()
-
-
-class _Listener(can.Listener):
-    def __init__(self, link: BusLink) -> None:
-        self._link = link
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._link._on_frame(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        self._link.receive_errors += 1
-        log.error("receive error: %s", exc)
+def bus_opener(params: BusParams, can_filters: list[dict] | None = None) -> Callable[[], can.BusABC]:
+    """``open_bus`` with these arguments, for ``BusLink(opener=...)`` to reconnect with."""
+    return functools.partial(open_bus, params, can_filters)
