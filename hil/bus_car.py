@@ -7,6 +7,11 @@ uses the interface's codec (lateral_can.can), never the controller.
 
 `advance(t)` is pure stepping (used by tests and by a step-locked demo); `run()` is
 the task that does it on a timer every `step` seconds.
+
+A scenario's `faults` (hil.faults) act on the frames advance() returns; during an
+`eps_fault` the EPS ignores torque requests (receive() does not pass them to the plant,
+which keeps the last one from before the fault and times it out).  Without faults the
+frames are exactly those of the plain car.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import can
 from lateral_can.can.codec import Codec
 from lateral_can.can.signal_map import load_interface
 
+from .faults import FaultInjector, parse_faults
 from .plant import Emulator, EmulatorParams
 
 DEFAULT_MAP = Path(__file__).resolve().parents[1] / "dbc" / "lateral_can.map.toml"
@@ -49,7 +55,10 @@ class BusCar:
         self.log: list[tuple] | None = None      # (t, truth, request, status) per log_every, when enabled
         self.sent = 0
         self.rejected_requests = 0
+        self.ignored_requests = 0                # valid requests the EPS ignored (eps_fault)
         self.send_errors = 0
+        faults = parse_faults(spec["faults"]) if spec.get("faults") else ()
+        self.faults = FaultInjector(faults, db, smap, seed) if faults else None
 
     def receive(self, msg: can.Message, t: float) -> None:
         """A frame from the bus at time t: keep it if it is a valid torque request."""
@@ -59,6 +68,9 @@ class BusCar:
                 self.rejected_requests += 1
             return
         if result.message == self._req_msg:
+            if self.faults is not None and self.faults.ignores_requests(t):
+                self.ignored_requests += 1
+                return
             active = bool(values.get(self._act_sig, 0)) if self._act_sig else True
             self.request = (values[self._req_sig] * self._req_scale, active, t)
         elif result.message == self._status_msg:
@@ -73,7 +85,8 @@ class BusCar:
             spec = tx.get(role)
             if spec is not None:
                 frames.setdefault((spec[0], ts), {})[spec[1]] = value * spec[2]
-        return [self.codec.encode_signals(message, values, ts).frame for (message, ts), values in frames.items()]
+        out = [self.codec.encode_signals(message, values, ts).frame for (message, ts), values in frames.items()]
+        return out if self.faults is None else self.faults.apply(out, t)
 
     def _send(self, frames: list[can.Message]) -> None:
         for frame in frames:

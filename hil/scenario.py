@@ -6,10 +6,14 @@ simulator reads the same files):
     name, description, mode ("angle" | "cascade"), duration (s), speed (m/s profile),
     curvature (1/m profile), bank_deg (deg profile), angle_deg (deg profile at the
     steering wheel, angle mode), driver_torque (N m profile at the pinion, load sign),
-    initial (plant state overrides, SI), criteria (metric name -> upper bound)
+    initial (plant state overrides, SI), criteria (metric name -> upper bound),
+    faults (an array of tables [[faults]]: kind, start, duration, message or role, and the
+    kind's params; hil.faults)
 
 Profiles are those of lateral_can.profiles.  Criteria names are the metrics of
 lateral_can.sim.compute_metrics; a scenario passes when every metric <= its bound.
+Faults act on the bus (hil.bus_car.BusCar); the in-process simulator has no bus and
+runs a scenario without them.  The shipped fault scenarios are named fault-*.
 """
 
 from __future__ import annotations
@@ -21,20 +25,25 @@ from pathlib import Path
 
 from lateral_can.profiles import profile
 
+from .faults import parse_faults
+from .sensors import ROLES
+
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 KEYS = frozenset({"name", "description", "mode", "duration", "speed", "curvature", "bank_deg", "angle_deg",
-                  "driver_torque", "initial", "criteria"})
+                  "driver_torque", "initial", "criteria", "faults"})
 PROFILE_KEYS = ("speed", "curvature", "bank_deg", "angle_deg", "driver_torque")
 INITIAL_KEYS = frozenset({"beta", "yaw_rate", "e_y", "e_psi", "theta", "rate"})
 METRICS = frozenset({"lat_err_max_m", "lat_err_rms_m", "lat_err_final_m", "steer_err_rms_deg", "steer_err_final_deg",
                      "rise_time_s", "overshoot_pct", "torque_tv_nm_per_s", "bank_err_max_deg", "slip_err_rms_deg",
                      "curvature_est_err_pct"})
 MODES = ("angle", "cascade")
+FAULT_PREFIX = "fault-"
 
 
-def names() -> list[str]:
-    """The scenario names shipped in hil/scenarios, sorted."""
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+def names(faults: bool = False) -> list[str]:
+    """The scenario names shipped in hil/scenarios, sorted: the nominal ones, or with
+    `faults` the fault scenarios (fault-*)."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml") if p.stem.startswith(FAULT_PREFIX) == faults)
 
 
 def load(name_or_path: str | Path) -> dict:
@@ -43,7 +52,8 @@ def load(name_or_path: str | Path) -> dict:
     if path.suffix != ".toml":
         path = SCENARIO_DIR / f"{name_or_path}.toml"
         if not path.is_file():
-            raise ValueError(f"unknown scenario {str(name_or_path)!r}; known: {', '.join(names())}")
+            raise ValueError(f"unknown scenario {str(name_or_path)!r}; "
+                             f"known: {', '.join(names() + names(faults=True))}")
     with path.open("rb") as fh:
         spec = tomllib.load(fh)
     spec.setdefault("name", path.stem)
@@ -77,3 +87,14 @@ def validate(spec: Mapping) -> None:
             raise ValueError(f"scenario {name}: unknown criterion {metric!r}; metrics: {sorted(METRICS)}")
         if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not math.isfinite(bound):
             raise ValueError(f"scenario {name}: criterion {metric} must be a finite number")
+    if "faults" in spec:
+        try:
+            faults = parse_faults(spec["faults"])
+        except ValueError as exc:
+            raise ValueError(f"scenario {name}: {exc}") from None
+        for i, f in enumerate(faults):
+            if f.start >= duration:
+                raise ValueError(f"scenario {name}: faults[{i}].start must be < the duration {duration:g} s")
+            if f.role is not None and f.role not in ROLES:
+                raise ValueError(f"scenario {name}: faults[{i}].role {f.role!r} is not a role of the car; "
+                                 f"known: {', '.join(ROLES)}")
