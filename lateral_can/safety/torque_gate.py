@@ -5,7 +5,7 @@ the limits comma.ai's panda enforces on a torque-steering car
 (opendbc/safety/lateral.h: ``steer_torque_cmd_checks`` with the motor-torque
 ``dist_to_meas_check``, ``rt_torque_rate_limit_check`` and the global max check),
 and says which limit cut it (the ``Limit`` bit of the tightest bound the torque was
-cut to; ties name the first of max, rate, measured, real time) together with the request.
+cut to; ties name the first of rate, max, measured, real time) together with the request.
 panda *rejects* a frame that breaks a limit; the gate *shapes* the request so that
 no frame it sends would be rejected.
 
