@@ -3,7 +3,7 @@ quantisation to the DBC resolution, seeded (numpy's PCG64).
 
 Roles and units are those of the signal map (SI, ISO 8855 signs).  A group is one
 message's timing: its period and its phase within the period (ECUs are not aligned), in
-whole plant steps.  Physics of the readings:
+whole plant steps.  Physics of the readings (hil.plant's sources compute them):
 
 - lat_accel: an accelerometer reads the specific force, the tire forces over mass
   (F_yf + F_yr)/m, not the bank force; on a bank at steady state v*psi' - g*sin(bank).
@@ -23,7 +23,7 @@ Discrete roles (eps_state, path_quality, command_mode) carry ints without noise.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -99,8 +99,8 @@ class SensorParams:
     def __post_init__(self) -> None:
         for g in self.groups:
             for role in g.roles:
-                if role not in _TRUE:
-                    raise ValueError(f"sensors: unknown role {role!r}; known: {', '.join(_TRUE)}")
+                if role not in ROLES:
+                    raise ValueError(f"sensors: unknown role {role!r}; known: {', '.join(ROLES)}")
 
     def channel(self, role: str) -> Channel | None:
         """The noise model of a role (None: a discrete role)."""
@@ -138,61 +138,67 @@ class Truth(NamedTuple):
     angle_request: float    # rad, steering-wheel angle request (angle mode)
 
 
-def _front(x: Truth, lf: float) -> float:
-    return math.hypot(x.v, x.v * x.beta + lf * x.yaw_rate)
-
-
-# role -> true value from (truth, lf, track/2)
-_TRUE: dict[str, Callable[[Truth, float, float], float]] = {
-    "yaw_rate": lambda x, lf, w: x.yaw_rate,
-    "lat_accel": lambda x, lf, w: x.lat_accel,
-    "lon_accel": lambda x, lf, w: x.v_dot,
-    "speed": lambda x, lf, w: x.v,
-    "wheel_speed_fl": lambda x, lf, w: max(0.0, _front(x, lf) - x.yaw_rate * w),
-    "wheel_speed_fr": lambda x, lf, w: max(0.0, _front(x, lf) + x.yaw_rate * w),
-    "wheel_speed_rl": lambda x, lf, w: max(0.0, x.v - x.yaw_rate * w),
-    "wheel_speed_rr": lambda x, lf, w: max(0.0, x.v + x.yaw_rate * w),
-    "steer_angle": lambda x, lf, w: x.theta,
-    "steer_rate": lambda x, lf, w: x.rate,
-    "eps_torque": lambda x, lf, w: x.torque,
-    "driver_torque": lambda x, lf, w: -x.driver_torque,
-    "eps_state": lambda x, lf, w: x.eps_state,
-    "path_lat_error": lambda x, lf, w: x.e_y,
-    "path_heading_error": lambda x, lf, w: x.e_psi,
-    "path_quality": lambda x, lf, w: 3,
-    "path_curvature": lambda x, lf, w: x.kappa,
-    "path_curvature_rate": lambda x, lf, w: x.kappa_rate,
-    "command_mode": lambda x, lf, w: x.mode,
-    "command_angle": lambda x, lf, w: x.angle_request,
-}
+ROLES = ("yaw_rate", "lat_accel", "lon_accel", "speed", "wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl",
+         "wheel_speed_rr", "steer_angle", "steer_rate", "eps_torque", "driver_torque", "eps_state",
+         "path_lat_error", "path_heading_error", "path_quality", "path_curvature", "path_curvature_rate",
+         "command_mode", "command_angle")
 _DISCRETE = {"eps_state", "path_quality", "command_mode"}
-ROLES = tuple(_TRUE)
 
 Sample = tuple[str, float, float]   # (role, t, value), SI
+Source = Callable[[], float]        # the true value of a role at the plant's current state
 
 
 class Sensors:
-    """Samples the roles due at a plant step; deterministic for a seed."""
+    """Samples the roles due at a plant step; deterministic for a seed.
 
-    def __init__(self, params: SensorParams, h: float, lf: float, track_width: float, seed: int = 0) -> None:
+    The true values come from `sources` (role -> a function of no arguments reading the
+    plant's current state), so sampling builds nothing per instant.  `roles` limits what
+    is produced (None: every role of the groups); the noise draws of the others are still
+    taken, in order, so each produced sample is the one the full set gives, bit for bit."""
+
+    def __init__(self, params: SensorParams, h: float, sources: Mapping[str, Source], seed: int = 0,
+                 roles: Collection[str] | None = None) -> None:
         self.params = params
-        self._lf, self._half = lf, 0.5 * track_width
+        self._h = h
+        if roles is not None and set(roles) - set(ROLES):
+            raise ValueError(f"sensors: unknown role(s) {sorted(set(roles) - set(ROLES))}; known: {', '.join(ROLES)}")
         groups = []
         for g in params.groups:
             period = int(round(g.period / h))
             if period < 1 or abs(period * h - g.period) > 1e-9 or abs(round(g.phase / h) * h - g.phase) > 1e-9:
                 raise ValueError(f"sensor group {g.roles}: period and phase must be whole plant steps of {h} s")
-            chans = []
-            for role in g.roles:
+            groups.append((period, int(round(g.phase / h)) % period, g.roles))
+        # the schedule repeats every lcm of the periods; per step in it, the channels due in order
+        cycle = math.lcm(*(g[0] for g in groups)) if groups else 1
+        due = [[role for period, phase, names in groups if k % period == phase for role in names]
+               for k in range(cycle)]
+        wanted = set(ROLES if roles is None else roles)
+        # steps that sample: those with a wanted role, and step 0 (the first call samples t = 0)
+        visited = [k for k in range(cycle) if k == 0 or any(r in wanted for r in due[k])]
+        self._table: list[tuple] = [()] * cycle
+        self._discard = [0] * cycle
+        gap = [0] * cycle
+        for n, k in enumerate(visited):
+            entries, skip = [], 0
+            for role in due[k]:
                 c = params.channel(role)
-                chans.append((role, _TRUE[role], role in _DISCRETE,
-                              c.noise if c else 0.0, c.bias if c else 0.0, c.resolution if c else 0.0))
-            groups.append((period, int(round(g.phase / h)) % period, tuple(chans)))
-        # the schedule repeats every lcm of the periods: per step in it, the channels due
-        self._cycle = math.lcm(*(g[0] for g in groups)) if groups else 1
-        self._table = [tuple(c for period, phase, chans in groups if k % period == phase for c in chans)
-                       for k in range(self._cycle)]
-        self.schedule = tuple(bool(c) for c in self._table)   # step k samples iff schedule[k % len]
+                draws = 1 if c is not None and c.noise else 0
+                if role not in wanted:
+                    skip += draws
+                    continue
+                entries.append((role, sources[role], c is None, skip, c.noise if c else 0.0, c.bias if c else 0.0,
+                                c.resolution if c else 0.0))
+                skip = 0
+            # the draws of this step's unwanted roles after the last wanted one, and of the steps
+            # up to the next visited one, are discarded after this step's samples
+            k_next = visited[n + 1] if n + 1 < len(visited) else cycle
+            self._discard[k] = skip + sum(1 for j in range(k + 1, k_next) for role in due[j]
+                                          if (c := params.channel(role)) is not None and c.noise)
+            self._table[k] = tuple(entries)
+            for j in range(k, k_next):
+                gap[j] = k_next - j
+        self._cycle = cycle
+        self.gap = tuple(gap)       # from step k, the next one that samples is k + gap[k % len(gap)]
         self.reset(seed)
 
     def reset(self, seed: int = 0) -> None:
@@ -204,17 +210,32 @@ class Sensors:
         self._normal = self._rng.standard_normal(_BATCH).tolist()
         return self._normal
 
-    def sample(self, k: int, truth: Truth, out: list[Sample]) -> None:
-        """Append the samples due at step k (time truth.t) to out."""
-        normal, t, lf, half = self._normal, truth.t, self._lf, self._half
-        for role, get, discrete, noise, bias, q in self._table[k % self._cycle]:
+    def _skip(self, n: int) -> list[float]:
+        """Discard the next n draws (as n pops would); returns the current batch."""
+        normal = self._normal
+        while n > len(normal):
+            n -= len(normal)
+            normal = self._refill()
+        del normal[len(normal) - n:]
+        return normal
+
+    def sample(self, k: int, out: list[Sample], _round: float = _ROUND) -> None:
+        """Append the samples due at visited step k (time k*h) to out."""
+        normal, t = self._normal, k * self._h
+        slot = k % self._cycle
+        for role, get, discrete, skip, noise, bias, q in self._table[slot]:
+            if skip:
+                normal = self._skip(skip)
             if discrete:
-                out.append((role, t, get(truth, lf, half)))
+                out.append((role, t, get()))
                 continue
-            x = get(truth, lf, half) + bias
+            x = get() + bias
             if noise:
-                x += noise * (normal.pop() if normal else self._refill().pop())
-                normal = self._normal
+                if not normal:
+                    normal = self._refill()
+                x += noise * normal.pop()
             if q:   # round half to even, as round(x / q), by the float adder (|x / q| < 2**51)
-                x = (x / q + _ROUND - _ROUND) * q
+                x = (x / q + _round - _round) * q
             out.append((role, t, x))
+        if self._discard[slot]:
+            self._skip(self._discard[slot])

@@ -154,3 +154,26 @@ def test_bad_timing_is_rejected():
         Emulator(CRUISE, EmulatorParams(sensors=SensorParams(groups=(Group(0.0105, 0.0, ("speed",)),))))
     with pytest.raises(ValueError, match="unknown role"):
         SensorParams(groups=(Group(0.01, 0.0, ("no_such_role",)),))
+
+
+@pytest.mark.parametrize("roles", [("yaw_rate", "steer_angle", "eps_state", "path_curvature", "command_angle"),
+                                   ("wheel_speed_rr",), ("command_mode", "path_quality"), ()])
+def test_a_subset_of_roles_is_the_full_set_filtered(roles):
+    """Producing fewer roles leaves out the others' samples and nothing else: each sample is
+    the full set's, the same value to the bit (the unproduced roles' noise is still drawn),
+    across a refill of the noise batch (5 s: about 11 000 draws) and a varying request."""
+    spec = {**CRUISE, "driver_torque": {"kind": "sine", "amplitude": 0.4, "period": 1.7}}
+    full, part = Emulator(spec, seed=4), Emulator(spec, seed=4, roles=roles)
+    got, want = [], []
+    for k in range(1, 501):
+        request = (2.0 * math.sin(0.05 * k), k % 60 > 3, (k - 1) * 0.01)
+        want += [s for s in full.step(k * 0.01, *request).samples if s[0] in roles]
+        got += part.step(k * 0.01, *request).samples
+        assert part.truth() == full.truth()
+    assert got == want
+    assert {r for r, _, _ in got} == set(roles)
+
+
+def test_unknown_roles_are_rejected():
+    with pytest.raises(ValueError, match="unknown role"):
+        Emulator(CRUISE, roles=("yaw_rate", "yaw"))
