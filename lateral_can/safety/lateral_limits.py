@@ -1,0 +1,172 @@
+"""ISO 11270 lateral limits on the commanded steering angle, as openpilot applies them.
+
+openpilot (selfdrive/controls/lib/drive_helpers.py, clip_curvature) bounds the commanded
+path curvature kappa at speed v with road roll phi:
+
+    |kappa_k - kappa_{k-1}| <= J_max*dt/v^2                 lateral jerk, J_max = 5.0 m/s^3
+    (-A_max + g*phi)/v^2 <= kappa <= (A_max + g*phi)/v^2     lateral accel, A_max = 3.0 m/s^2
+
+Our chain commands a steering-wheel angle theta (cascade: theta = i_s*delta_des from the
+TTC; angle mode: the request itself).  The controller's steady-state model
+(feedforward.SteadyStateGains: 5.34 corrected, with the bank term; f = g*sin(bank), bank +
+when the road is lower on the left) maps it to a path curvature and a felt acceleration:
+
+    theta = i_s*((d0 + d1*v^2)*kappa + df*f)     (d0 = L, d1 = K_us, df = -K_us)
+    a     = v^2*kappa - f                        (what the accelerometer and the occupants feel)
+
+so at this tick's v and f, theta = base + gain*a with gain = i_s*(d0 + d1*v^2)/v^2.  The
+limits, in this order (each clip reports its Limit bit):
+
+    LAT_ACCEL   |a| <= A_max                        theta in base -/+ gain*A_max
+    LAT_JERK    |delta(v^2 kappa)| <= J_max*dt      |theta - theta_prev| <= gain*J_max*dt
+    ANGLE       |theta| <= max_angle
+    ANGLE_RATE  |theta - theta_prev| <= max_angle_rate*dt
+
+Differences from openpilot (docs/safety_lateral.md):
+
+* roll allowance g*sin(bank) instead of g*phi (6.04 instead of 6.50 m/s^2 on a 38 deg bank);
+* the jerk bound acts on the change of the command at this tick's speed and bank (for a
+  fixed v and bank exactly openpilot's curvature step).  A jump of the bank or speed
+  estimate moves the model's curvature of an unchanged angle; bounding that would steer the
+  wheel in answer to an estimate;
+* the jerk clip comes after the acceleration clip: when the previous output is out of the
+  acceleration window by more than a jerk step (a speed or bank estimate jump), the output
+  walks back at the jerk limit instead of jumping (openpilot lets the acceleration win);
+* below min_speed only the angle and rate bounds apply (openpilot clamps v to 1 m/s).
+
+Bad input (non-finite, dt <= 0, or a result that overflows) holds the last output with
+valid=False and leaves the state alone; step() never raises.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from ..control.feedforward import SteadyStateGains
+from ..models.vehicle import G, VehicleParams
+from ..numeric import isfinite, new_tuple
+from .flags import Limit
+
+_sin = math.sin
+_NAN = math.nan
+_LAT_ACCEL = int(Limit.LAT_ACCEL)
+_LAT_JERK = int(Limit.LAT_JERK)
+_ANGLE = int(Limit.ANGLE)
+_ANGLE_RATE = int(Limit.ANGLE_RATE)
+
+
+@dataclass(frozen=True)
+class LateralLimits:
+    """Bounds on the commanded steering-wheel angle.
+
+    max_lat_accel, max_lat_jerk: ISO 11270 (openpilot's ISO_LATERAL_ACCEL, MAX_LATERAL_JERK);
+        math.inf switches one off.
+    max_angle: 500 deg at the steering wheel, 40 deg inside the rack's end stops (540 deg:
+        1.5 turns, 36 deg at the road wheels at 15:1, hil SteeringParams.travel_deg).
+    max_angle_rate: 720 deg/s (2 turns/s), above what the EPS can move (about 640 deg/s at
+        full torque, reference.max_rate 688 deg/s), so it never slows a command the car
+        could follow, and turns a jump into 7.2 deg per 10 ms tick.
+    min_speed: below it only max_angle and max_angle_rate apply (openpilot's MIN_SPEED; under
+        about 4 m/s the rate bound is the tighter one anyway).
+    """
+
+    max_lat_accel: float = 3.0                    # m/s^2
+    max_lat_jerk: float = 5.0                     # m/s^3
+    max_angle: float = math.radians(500.0)        # rad, steering wheel
+    max_angle_rate: float = math.radians(720.0)   # rad/s, steering wheel
+    min_speed: float = 1.0                        # m/s
+
+    def __post_init__(self) -> None:
+        for name in ("max_lat_accel", "max_lat_jerk"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"lateral_limits.{name} must be > 0 (math.inf: off)")
+        for name in ("max_angle", "max_angle_rate"):
+            value = getattr(self, name)
+            if not (isfinite(value) and value > 0.0):
+                raise ValueError(f"lateral_limits.{name} must be a finite number > 0")
+        if not (isfinite(self.min_speed) and self.min_speed > 0.0):
+            raise ValueError("lateral_limits.min_speed must be a finite number > 0")
+
+
+class LimitedAngle(NamedTuple):
+    theta: float       # rad, steering-wheel angle to command
+    limits: int        # Limit bits that changed the request at this tick
+    requested: float   # rad, theta_des as given
+    lat_accel: float   # m/s^2, v^2*kappa - g*sin(bank) of the output (NaN before the first good step)
+    kappa: float       # 1/m, steady-state path curvature of the output
+    valid: bool        # False: bad input, the last output held
+
+
+class LateralLimiter:
+    """step(dt, theta_des, speed, bank_angle): steering-wheel angle (rad), speed (m/s), road
+    bank (rad, + lower on the left) -> LimitedAngle.  `vehicle` is the controller's model."""
+
+    def __init__(self, params: LateralLimits = LateralLimits(), vehicle: VehicleParams = VehicleParams()) -> None:
+        ss = SteadyStateGains(vehicle)
+        if ss.d1 < 0.0:
+            raise ValueError("lateral_limits: the vehicle model oversteers (K_us < 0); the steady-state "
+                             "curvature of an angle is undefined above its critical speed")
+        self.params = params
+        self._d0, self._d1, self._df = ss.d0, ss.d1, ss.df
+        self._ratio = vehicle.steering_ratio
+        self._inv_ratio = 1.0 / vehicle.steering_ratio
+        self.reset()
+
+    def reset(self, theta: float = 0.0) -> None:
+        """Start the rate and jerk limits from theta (the measured angle on engagement), clipped to
+        max_angle; a non-finite theta starts from 0."""
+        m = self.params.max_angle
+        self._theta = (m if theta > m else (-m if theta < -m else theta)) if isfinite(theta) else 0.0
+        self._kappa = _NAN
+        self._lat = _NAN
+
+    def step(self, dt: float, theta_des: float, speed: float, bank_angle: float) -> LimitedAngle:
+        theta_prev = self._theta
+        if not (dt > 0.0 and isfinite(dt + theta_des + speed + bank_angle)):
+            return new_tuple(LimitedAngle, (theta_prev, 0, theta_des, self._lat, self._kappa, False))
+        p = self.params
+        ratio, df = self._ratio, self._df
+        f = G * _sin(bank_angle)
+        q = speed * speed
+        den = self._d0 + self._d1 * q       # d(delta)/d(kappa) of the steady-state model
+        theta = theta_des
+        limits = 0
+        if speed >= p.min_speed:
+            gain = ratio * den / q          # d(theta)/d(v^2 kappa)
+            base = ratio * df * f + gain * f
+            a_max = p.max_lat_accel * gain
+            if theta > base + a_max:
+                theta = base + a_max
+                limits = _LAT_ACCEL
+            elif theta < base - a_max:
+                theta = base - a_max
+                limits = _LAT_ACCEL
+            j = p.max_lat_jerk * dt * gain
+            if theta > theta_prev + j:
+                theta = theta_prev + j
+                limits |= _LAT_JERK
+            elif theta < theta_prev - j:
+                theta = theta_prev - j
+                limits |= _LAT_JERK
+        m = p.max_angle
+        if theta > m:
+            theta = m
+            limits |= _ANGLE
+        elif theta < -m:
+            theta = -m
+            limits |= _ANGLE
+        r = p.max_angle_rate * dt
+        if theta > theta_prev + r:
+            theta = theta_prev + r
+            limits |= _ANGLE_RATE
+        elif theta < theta_prev - r:
+            theta = theta_prev - r
+            limits |= _ANGLE_RATE
+        kappa = (theta * self._inv_ratio - df * f) / den
+        lat = q * kappa - f
+        if not isfinite(theta + lat):  # absurd but finite input (v^2 overflows)
+            return new_tuple(LimitedAngle, (theta_prev, 0, theta_des, self._lat, self._kappa, False))
+        self._theta, self._kappa, self._lat = theta, kappa, lat
+        return new_tuple(LimitedAngle, (theta, limits, theta_des, lat, kappa, True))

@@ -1,0 +1,480 @@
+"""ISO 11270 lateral limits on the commanded steering angle (lateral_can/safety/lateral_limits.py)."""
+
+import math
+import statistics
+import sys
+import timeit
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil.plant import Emulator
+from lateral_can.chain import Chain, Mode
+from lateral_can.control.feedforward import SteadyStateGains
+from lateral_can.inputs import InputReader
+from lateral_can.models.vehicle import G, VehicleParams, bank_angle
+from lateral_can.safety.flags import Limit
+from lateral_can.safety.lateral_limits import LateralLimiter, LateralLimits, LimitedAngle
+from lateral_can.scenarios import Scenario, load, names
+from lateral_can.sim import Recorder, SimConfig, failed_criteria, role_store
+
+DEG = math.pi / 180.0
+DT = 0.01
+CAR = VehicleParams()
+SS = SteadyStateGains(CAR)
+RATIO = CAR.steering_ratio
+L_MAX = LateralLimits()
+ISO = int(Limit.LAT_ACCEL | Limit.LAT_JERK)
+CASCADE = [n for n in names() if load(n)["mode"] == "cascade"]
+ANGLE = [n for n in names() if load(n)["mode"] == "angle"]
+
+
+def theta_for(a_felt, v, bank=0.0):
+    """Steering-wheel angle whose steady-state curvature gives felt lateral accel a_felt."""
+    f = G * math.sin(bank)
+    kappa = (a_felt + f) / (v * v)
+    return RATIO * SS.delta(kappa, v, f)
+
+
+def settle(lim, theta, v, bank=0.0, n=400):
+    out = None
+    for _ in range(n):
+        out = lim.step(DT, theta, v, bank)
+    return out
+
+
+# ---- parameters ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("field, value", [("max_lat_accel", 0.0), ("max_lat_accel", math.nan), ("max_lat_jerk", -1.0),
+                                          ("max_angle", math.inf), ("max_angle", 0.0), ("max_angle_rate", math.nan),
+                                          ("min_speed", -0.1), ("min_speed", math.inf)])
+def test_params_reject_bad_values_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"lateral_limits.{field}"):
+        LateralLimits(**{field: value})
+
+
+def test_defaults_and_infinite_iso_limits_switch_them_off():
+    assert (L_MAX.max_lat_accel, L_MAX.max_lat_jerk) == (3.0, 5.0)
+    assert math.degrees(L_MAX.max_angle) == pytest.approx(500.0)
+    assert math.degrees(L_MAX.max_angle_rate) == pytest.approx(720.0)
+    off = LateralLimiter(LateralLimits(max_lat_accel=math.inf, max_lat_jerk=math.inf))
+    off.reset(0.0)
+    out = off.step(DT, 7.0 * DEG, 31.3, 0.0)      # a step ISO would cut to 0.27 deg at 31.3 m/s
+    assert out.limits == 0 and out.theta == 7.0 * DEG
+    assert off.step(DT, 30.0 * DEG, 31.3, 0.0).limits == Limit.ANGLE_RATE
+
+
+def test_oversteering_vehicle_is_rejected():
+    with pytest.raises(ValueError, match="oversteers"):
+        LateralLimiter(vehicle=replace(CAR, cf=150_000.0, cr=80_000.0))
+
+
+# ---- the limits one by one ------------------------------------------------------------------------------
+
+def test_admissible_request_passes_bit_for_bit():
+    lim = LateralLimiter()
+    lim.reset(10.0 * DEG)
+    out = lim.step(DT, 10.0 * DEG, 20.0, 0.0)
+    assert out == LimitedAngle(10.0 * DEG, 0, 10.0 * DEG, out.lat_accel, out.kappa, True)
+    # kappa = delta/(L + K_us v^2) = 0.011636/4.1714 1/m, a = v^2 kappa
+    assert out.kappa == pytest.approx(10.0 * DEG / RATIO / (2.8 + CAR.understeer_gradient() * 400.0), rel=1e-12)
+    assert out.lat_accel == pytest.approx(1.1158, abs=1e-4)
+
+
+def test_lateral_acceleration_is_bounded_at_3_m_s2():
+    lim = LateralLimiter()
+    lim.reset(0.0)
+    out = settle(lim, 60.0 * DEG, 20.0)             # asks 6.69 m/s^2
+    assert out.limits == Limit.LAT_ACCEL
+    assert out.lat_accel == pytest.approx(3.0, abs=1e-12)
+    assert math.degrees(out.theta) == pytest.approx(26.888, abs=1e-3)   # 15*(L + K_us v^2)*3/v^2
+    assert lim.step(DT, -60.0 * DEG, 20.0, 0.0).limits & Limit.LAT_JERK  # the way back is jerk-limited too
+    assert settle(lim, -60.0 * DEG, 20.0).lat_accel == pytest.approx(-3.0, abs=1e-12)
+
+
+def test_lateral_jerk_is_bounded_at_5_m_s3_per_tick():
+    lim = LateralLimiter()
+    lim.reset(0.0)
+    target = 20.0 * DEG                             # 2.2315 m/s^2 at 20 m/s
+    a = [lim.step(DT, target, 20.0, 0.0) for _ in range(60)]
+    steps = np.diff([0.0] + [o.lat_accel for o in a])
+    assert np.allclose(steps[:44], 0.05, atol=1e-12)          # 5 m/s^3 * 10 ms
+    assert all(o.limits == Limit.LAT_JERK for o in a[:44])
+    first_exact = next(i for i, o in enumerate(a) if o.theta == target)
+    assert first_exact == 44 and a[first_exact].limits == 0     # 45 ticks: 2.2315/0.05 = 44.6
+    assert a[-1].lat_accel == pytest.approx(2.2315, abs=1e-4)
+
+
+def test_jerk_step_scales_with_speed_squared_and_time_step():
+    for v, dt in ((10.0, 0.01), (25.0, 0.02)):
+        lim = LateralLimiter()
+        lim.reset(0.0)
+        out = lim.step(dt, 90.0 * DEG, v, 0.0)
+        assert out.kappa == pytest.approx(5.0 * dt / v ** 2, rel=1e-12)
+
+
+def test_roll_allowance_sign_on_bank_lanes():
+    """bank-lanes: 38 deg bank at 40 m/s on the 265 m curve (0.00377 1/m): v^2 kappa = 6.03 m/s^2, but
+    g sin(38 deg) = 6.04 m/s^2 of it is carried by the bank (road lower on the left, + in ISO 8855)."""
+    v, kappa, bank = 40.0, 0.00377, 38.0 * DEG
+    theta = RATIO * SS.delta(kappa, v, G * math.sin(bank))   # the TTC's steady-state feedforward
+    lim = LateralLimiter()
+    lim.reset(theta)
+    out = lim.step(DT, theta, v, bank)
+    assert out.limits == 0 and out.theta == theta
+    assert out.kappa == pytest.approx(kappa, rel=1e-12)
+    assert out.lat_accel == pytest.approx(1600.0 * kappa - G * math.sin(bank), abs=1e-12)   # -0.0056
+    # the same curve on a flat road, or on a bank of the other sign (felt 6.03 and 12.07 m/s^2), is cut
+    for wrong in (0.0, -bank):
+        theta_w = RATIO * SS.delta(kappa, v, G * math.sin(wrong))
+        lim.reset(theta_w)
+        out = settle(lim, theta_w, v, wrong)
+        assert out.limits == Limit.LAT_ACCEL and out.lat_accel == pytest.approx(3.0, abs=1e-12)
+    # the exact in-plane gravity g*sin(38 deg) = 6.04, openpilot's g*phi would allow 6.50 m/s^2
+    assert G * math.sin(bank) == pytest.approx(6.0376, abs=1e-4) and G * bank == pytest.approx(6.5040, abs=1e-4)
+
+
+def test_bank_estimate_jump_does_not_move_the_wheel():
+    """The bank estimate dropping from 38 deg to 0 (an EKF reset) in the banked curve: the same angle now
+    means 2.03 m/s^2 on a flat road in the model; nothing is cut and the wheel stays where it is."""
+    v, kappa, bank = 40.0, 0.00377, 38.0 * DEG
+    theta = RATIO * SS.delta(kappa, v, G * math.sin(bank))
+    lim = LateralLimiter()
+    lim.reset(theta)
+    lim.step(DT, theta, v, bank)
+    out = lim.step(DT, theta, v, 0.0)
+    assert out.limits == 0 and out.theta == theta
+    assert out.lat_accel == pytest.approx(2.035, abs=1e-3)
+
+
+def test_speed_jump_walks_back_at_the_jerk_limit():
+    """Jerk before acceleration: the speed input jumping from 20 to 40 m/s at 2.9 m/s^2 makes the same angle
+    5.84 m/s^2; the output returns to 3.0 m/s^2 in steps of 0.05 m/s^2 (5 m/s^3), not in one tick."""
+    theta = theta_for(2.9, 20.0)
+    lim = LateralLimiter()
+    lim.reset(theta)
+    assert lim.step(DT, theta, 20.0, 0.0).limits == 0
+    outs = [lim.step(DT, theta, 40.0, 0.0) for _ in range(80)]
+    a0 = 1600.0 * kappa_of(theta, 40.0, 0.0)
+    assert a0 == pytest.approx(5.84, abs=0.01)
+    a = [a0] + [o.lat_accel for o in outs]
+    assert np.allclose(np.diff(a)[:56], -0.05, atol=1e-9)
+    n = next(i for i, o in enumerate(outs) if o.lat_accel <= 3.0 + 1e-9)
+    assert n == math.ceil((a0 - 3.0) / 0.05) - 1 == 56
+    assert all(o.limits == Limit.LAT_ACCEL | Limit.LAT_JERK for o in outs[:n])
+    assert outs[-1].limits == Limit.LAT_ACCEL and outs[-1].lat_accel == pytest.approx(3.0, abs=1e-12)
+
+
+def test_angle_and_rate_bounds_below_min_speed():
+    lim = LateralLimiter()
+    lim.reset(0.0)
+    outs = [lim.step(DT, 600.0 * DEG, 0.5, 0.0) for _ in range(80)]
+    assert outs[0].theta == pytest.approx(7.2 * DEG) and outs[0].limits == Limit.ANGLE | Limit.ANGLE_RATE
+    assert np.allclose(np.diff([o.theta for o in outs[:69]]), 7.2 * DEG)
+    assert outs[-1].theta == L_MAX.max_angle and outs[-1].limits == Limit.ANGLE
+    assert lim.step(DT, 300.0 * DEG, -2.0, 0.0).limits == Limit.ANGLE_RATE   # reversing: a low speed too
+
+
+def test_rate_bound_binds_below_about_4_m_s_the_jerk_above():
+    """At 3 m/s one jerk step is 13.5 deg of steering wheel (> 7.2 deg per tick), at 5 m/s 4.96 deg."""
+    for v, step_deg, bit in ((3.0, 7.2, Limit.LAT_JERK | Limit.ANGLE_RATE), (5.0, 4.960, Limit.LAT_JERK)):
+        lim = LateralLimiter()
+        lim.reset(0.0)
+        out = lim.step(DT, 100.0 * DEG, v, 0.0)
+        assert out.limits == bit
+        assert math.degrees(out.theta) == pytest.approx(step_deg, abs=1e-3)
+
+
+@pytest.mark.parametrize("args", [(DT, math.nan, 20.0, 0.0), (DT, 0.1, math.inf, 0.0), (DT, 0.1, 20.0, math.nan),
+                                  (0.0, 0.1, 20.0, 0.0), (-DT, 0.1, 20.0, 0.0), (math.nan, 0.1, 20.0, 0.0),
+                                  (DT, 0.1, 1e200, 0.0)])
+def test_bad_input_holds_the_last_output_and_state(args):
+    lim = LateralLimiter()
+    lim.reset(5.0 * DEG)
+    good = lim.step(DT, 5.0 * DEG, 20.0, 0.0)
+    bad = lim.step(*args)
+    assert bad.valid is False and bad.limits == 0 and bad.theta == good.theta
+    assert bad.lat_accel == good.lat_accel and bad.kappa == good.kappa
+    assert bad.requested == args[1] or (math.isnan(bad.requested) and math.isnan(args[1]))
+    nxt = lim.step(DT, 5.0 * DEG, 20.0, 0.0)
+    assert nxt == good                              # the state did not move
+
+
+def test_bad_input_before_the_first_step_holds_the_reset_angle():
+    lim = LateralLimiter()
+    lim.reset(0.2)
+    out = lim.step(DT, math.nan, 20.0, 0.0)
+    assert out.theta == 0.2 and not out.valid and math.isnan(out.lat_accel) and math.isnan(out.kappa)
+
+
+def test_reset_starts_the_rate_limits_without_a_jump():
+    lim = LateralLimiter()
+    settle(lim, -20.0 * DEG, 20.0)
+    lim.reset(25.0 * DEG)                            # engaged with the wheel at 25 deg
+    out = lim.step(DT, 25.0 * DEG, 20.0, 0.0)
+    assert out.limits == 0 and out.theta == 25.0 * DEG
+    lim.reset(10.0)                                  # beyond the bound: clipped
+    assert lim.step(DT, 10.0, 0.5, 0.0).theta == L_MAX.max_angle
+    lim.reset(math.nan)
+    assert lim.step(DT, 0.0, 0.5, 0.0).theta == 0.0
+
+
+# ---- properties -----------------------------------------------------------------------------------------
+
+finite_angle = st.floats(-20.0, 20.0)
+sample = st.tuples(
+    st.one_of(st.just(DT), st.floats(1e-4, 0.1), st.sampled_from([0.0, -DT, math.nan])),
+    st.one_of(finite_angle, st.sampled_from([math.nan, math.inf, 1e300])),
+    st.one_of(st.floats(-5.0, 60.0), st.sampled_from([0.0, 0.999, 1.0, math.nan, 1e200])),
+    st.one_of(st.floats(-0.8, 0.8), st.sampled_from([math.nan, 38.0 * DEG])),
+)
+
+
+def kappa_of(theta, v, f):
+    return (theta / RATIO - SS.df * f) / (SS.d0 + SS.d1 * v * v)
+
+
+@settings(max_examples=1000, deadline=None)
+@given(st.floats(-10.0, 10.0), st.lists(sample, min_size=1, max_size=40))
+def test_property_bounds_hold_for_any_input_sequence(theta0, seq):
+    lim = LateralLimiter()
+    lim.reset(theta0)
+    m, rate, eps = L_MAX.max_angle, L_MAX.max_angle_rate, 1e-9
+    prev = max(-m, min(m, theta0))
+    for dt, theta_des, v, bank in seq:
+        out = lim.step(dt, theta_des, v, bank)
+        assert math.isfinite(out.theta) and abs(out.theta) <= m
+        if not out.valid:
+            assert out.theta == prev and out.limits == 0
+            continue
+        assert abs(out.theta - prev) <= rate * dt * (1 + eps)
+        assert math.isfinite(out.lat_accel) and math.isfinite(out.kappa)
+        if out.theta != theta_des:
+            assert out.limits != 0                      # never cut silently
+        if v >= L_MAX.min_speed:
+            f = G * math.sin(bank)
+            gain = RATIO * (SS.d0 + SS.d1 * v * v) / (v * v)       # d(theta)/d(v^2 kappa)
+            base = RATIO * SS.df * f + gain * f
+            jerk = gain * L_MAX.max_lat_jerk * dt
+            assert abs(out.theta - prev) <= jerk * (1 + eps) + 1e-15
+            lo = max(base - gain * L_MAX.max_lat_accel, prev - jerk, prev - rate * dt, -m)
+            hi = min(base + gain * L_MAX.max_lat_accel, prev + jerk, prev + rate * dt, m)
+            if lo <= hi:                                 # 3 m/s^2 reachable within the jerk and rate bounds
+                assert abs(out.lat_accel) <= L_MAX.max_lat_accel * (1 + eps) + 1e-9
+        prev = out.theta
+
+
+@settings(max_examples=1000, deadline=None)
+@given(st.floats(1.0, 50.0), st.floats(-0.5, 0.5), st.floats(-2.9, 2.9))
+def test_property_an_admissible_request_is_never_touched(v, bank, a_felt):
+    theta = theta_for(a_felt, v, bank)
+    if abs(theta) > L_MAX.max_angle:
+        return
+    lim = LateralLimiter()
+    lim.reset(theta)
+    out = lim.step(DT, theta, v, bank)
+    assert out.limits == 0 and out.theta == theta
+    assert out.lat_accel == pytest.approx(a_felt, abs=1e-9)
+
+
+# ---- the shipped scenarios ------------------------------------------------------------------------------
+
+def limit_sequence(thetas, speeds, banks, params=L_MAX):
+    lim = LateralLimiter(params)
+    lim.reset(thetas[0])
+    return [lim.step(DT, th, v, b) for th, v, b in zip(thetas, speeds, banks)]
+
+
+def nominal_feedforward(name):
+    """The cascade's noise-free command: the steady-state steer of the scenario's curvature on its bank."""
+    sc = Scenario.from_spec(load(name))
+    t = np.arange(int(round(sc.duration / DT))) * DT
+    v = np.array([sc.speed(x)[0] for x in t])
+    bank = np.array([sc.bank(x)[0] for x in t])
+    theta = np.array([RATIO * SS.delta(sc.curvature(x)[0], s, G * math.sin(b)) for x, s, b in zip(t, v, bank)])
+    return theta, v, bank
+
+
+@pytest.mark.parametrize("name", CASCADE)
+def test_nominal_feedforward_of_every_cascade_scenario_is_never_cut(name):
+    theta, v, bank = nominal_feedforward(name)
+    outs = limit_sequence(theta, v, bank)
+    assert all(o.limits == 0 for o in outs)
+    a = np.array([o.lat_accel for o in outs])
+    jerk = np.abs(np.diff(v * v * np.array([o.kappa for o in outs]))) / DT
+    # peaks: ttc-sine-0.01 2.25 m/s^2 and 1.41 m/s^3, bank-13-19 1.49 m/s^2 and 1.60 m/s^3, bank-lanes 0.30 m/s^2
+    # felt (6.03 of path acceleration) and 1.51 m/s^3
+    assert np.abs(a).max() <= 2.3 and jerk.max() <= 1.65
+
+
+def closed_loop(name, limiter_at=None):
+    """lateral_can.sim.run's loop (emulator + chain, no bus), recording the TTC's raw command.
+
+    limiter_at: None, "before" (on the TTC's angle, before the reference filter) or "after" (on the
+    shaped reference) puts a LateralLimiter into the chain, to see what it does in the loop."""
+    spec = load(name)
+    sc, cfg = Scenario.from_spec(spec), SimConfig()
+    emu, chain = Emulator(spec, cfg.emulator, seed=0), Chain(cfg.chain)
+    store = role_store(cfg.signal_map)
+    reader = InputReader(store)
+    speed = [0.0]
+    if limiter_at is not None:
+        chain.reference = LimitedReference(chain, speed, limiter_at == "after")
+    rec, rows = Recorder(), []
+    torque, active, sent = 0.0, False, -math.inf
+    for k in range(int(round(sc.duration / DT))):
+        t = k * DT
+        res = emu.step(t, torque, active, sent)
+        for role, ts, value in res.samples:
+            i = store.index.get(role)
+            if i is not None:
+                store.values[i], store.times[i] = value, ts
+        inp = reader.read(t, torque).chain
+        speed[0] = inp.speed
+        out = chain.step(DT, inp)
+        active = out.mode != Mode.OFF and out.valid
+        torque, sent = (out.torque if active else 0.0), t
+        rows.append((inp.speed, out.delta_des * RATIO, out.theta_des, out.bank_angle))
+        rec.add(t, res.truth, out, 0.0)
+    return np.array(rows).T, rec.result(sc, DT)
+
+
+class LimitedReference:
+    """The chain's reference filter with a LateralLimiter in front of it or behind it (experiment only)."""
+
+    def __init__(self, chain, speed, after):
+        self.ref, self.ekf, self.speed, self.after = chain.reference, chain.ekf, speed, after
+        self.lim = LateralLimiter()
+        self.cut = 0
+
+    def reset(self, angle=0.0):
+        self.ref.reset(angle)
+        self.lim.reset(angle)
+
+    def step(self, dt, target):
+        bank = bank_angle(self.ekf.vehicle, self.ekf.bank_force)
+        if self.after:
+            r = self.ref.step(dt, target)
+            out = self.lim.step(dt, r.angle, self.speed[0], bank)
+            self.cut += out.limits != 0
+            return r._replace(angle=out.theta)
+        out = self.lim.step(dt, target, self.speed[0], bank)
+        self.cut += out.limits != 0
+        return self.ref.step(dt, out.theta)
+
+
+@pytest.fixture(scope="module")
+def cascade_runs():
+    """(speed, raw TTC angle, shaped reference, EKF bank) per tick, from the first tick with a command."""
+    runs = {}
+    for name in CASCADE:
+        rows = closed_loop(name)[0]
+        runs[name] = rows[:, np.argmax(np.isfinite(rows[1])):]
+    return runs
+
+
+# peak |a| of the TTC's raw command (the EKF's bank), measured: ttc-ramp-0.001 1.19, ttc-ramp-0.003 1.73,
+# ttc-sine-0.005 1.49, ttc-sine-0.01 2.62, bank-13-19 2.56, bank-lanes 1.56 m/s^2
+PEAK_A = {"ttc-ramp-0.001": 1.3, "ttc-ramp-0.003": 1.9, "ttc-sine-0.005": 1.6, "ttc-sine-0.01": 2.8,
+          "bank-13-19": 2.8, "bank-lanes": 1.7}
+
+
+@pytest.mark.parametrize("name", CASCADE)
+def test_cascade_closed_loop_command_within_acceleration_angle_and_rate(cascade_runs, name):
+    v, raw, shaped, bank = cascade_runs[name]
+    assert np.isfinite(raw).all() and np.isfinite(shaped).all()
+    for cmd in (raw, shaped):
+        outs = limit_sequence(cmd, v, bank)
+        bits = 0
+        for o in outs:
+            bits |= o.limits
+        assert not bits & (Limit.LAT_ACCEL | Limit.ANGLE | Limit.ANGLE_RATE)
+    f = G * np.sin(bank)
+    a = v ** 2 * kappa_of(raw, v, f) - f
+    assert np.abs(a).max() <= PEAK_A[name]
+
+
+def test_bank_lanes_needs_the_roll_allowance(cascade_runs):
+    """Path acceleration v^2 kappa up to 7.3 m/s^2 (above 3 on 49 % of the run), felt at most 1.56:
+    openpilot's bound without the roll term would cut the banked curve."""
+    v, raw, _, bank = cascade_runs["bank-lanes"]
+    f = G * np.sin(bank)
+    v2k = v ** 2 * kappa_of(raw, v, f)
+    assert np.abs(v2k).max() > 7.0 and np.mean(np.abs(v2k) > 3.0) > 0.45     # 49 % of the 76 s
+    assert np.abs(v2k - f).max() < 1.6
+
+
+def test_raw_ttc_command_is_cut_by_the_per_tick_jerk_limit(cascade_runs):
+    """Decision for the lead: the TTC's output carries sensor and camera noise; per tick its jerk exceeds
+    5 m/s^3 on 26-64 % of the ticks (the shaped reference: at most 15 %).  Over 0.5 s it stays below 4.3."""
+    for name in CASCADE:
+        v, raw, shaped, bank = cascade_runs[name]
+        raw_cut = np.mean([o.limits & Limit.LAT_JERK != 0 for o in limit_sequence(raw, v, bank)])
+        shaped_cut = np.mean([o.limits & Limit.LAT_JERK != 0 for o in limit_sequence(shaped, v, bank)])
+        assert raw_cut >= 0.25 and shaped_cut <= 0.15, name
+        f = G * np.sin(bank)
+        v2k = v ** 2 * kappa_of(raw, v, f)
+        assert np.abs(v2k[50:] - v2k[:-50]).max() / 0.5 < 4.5, name
+
+
+@pytest.mark.slow
+def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_reference_it_does_not():
+    """bank-13-19: the limiter before the reference filter (inside the TTC's loop, which does not know its
+    command was cut) drives a growing oscillation, 33 m off the path; behind the filter it costs 1 mm."""
+    _, before = closed_loop("bank-13-19", "before")
+    _, after = closed_loop("bank-13-19", "after")
+    assert before.metrics["lat_err_max_m"] > 1.0
+    assert after.metrics["lat_err_max_m"] < 0.1 and failed_criteria(after) == []
+
+
+# the analytic angle-mode requests at the scenario's speed on a flat road: (cap, ticks until the
+# output first equals the request after its first step).  cap: 15*(L + K_us v^2)*3/v^2, None below the request
+ANGLE_CUTS = {
+    "sac-step-30": (None, 23),          # 10 m/s: 1.35 deg per tick
+    "sac-step-200": (None, 41),         # 5 m/s: 4.96 deg per tick (0.41 s)
+    "sac-square-18": (None, 35),        # 17.9 m/s: 0.523 deg per tick
+    "sac-square-18-fast": (16.21, None),  # 31.3 m/s: 3.33 m/s^2 asked
+    "sac-sine-40": (31.37, None),       # 17.9 m/s: 3.82 m/s^2 asked
+    "sac-ramp-150": (97.96, None),      # 9 m/s: 4.59 m/s^2 asked
+    "sac-sine-9": (None, None),         # 31.3 m/s: 1.67 m/s^2, 2.6 m/s^3: never cut
+}
+
+
+@pytest.mark.parametrize("name", ANGLE)
+def test_angle_mode_requests_under_the_iso_limits(name):
+    """Decision for the lead: ISO 11270 in angle mode too (it bounds what the car does, whatever the mode).
+    Then every step request is jerk-limited and three scenarios ask more than 3 m/s^2."""
+    sc = Scenario.from_spec(load(name))
+    t = np.arange(int(round(sc.duration / DT))) * DT
+    req = np.array([sc.angle(x)[0] for x in t])
+    v = np.array([sc.speed(x)[0] for x in t])
+    outs = limit_sequence(req, v, np.zeros_like(v))
+    theta = np.array([o.theta for o in outs])
+    cap, ticks = ANGLE_CUTS[name]
+    peak = math.degrees(np.abs(theta).max())
+    if cap is None:
+        assert peak == pytest.approx(math.degrees(np.abs(req).max()), abs=1e-9)
+        assert not any(o.limits & Limit.LAT_ACCEL for o in outs)
+    else:
+        assert peak == pytest.approx(cap, abs=0.01) and any(o.limits == Limit.LAT_ACCEL for o in outs)
+    jumps = np.flatnonzero(np.abs(np.diff(req)) > 1.0 * DEG)
+    if ticks is not None:
+        k0 = jumps[0] + 1
+        reached = next(k for k in range(k0, len(req)) if theta[k] == req[k])
+        assert reached - k0 + 1 == ticks
+    assert not any(o.limits & (Limit.ANGLE | Limit.ANGLE_RATE) for o in outs)
+    assert all(o.valid for o in outs)
+
+
+def test_step_cost():
+    if sys.gettrace() is not None:
+        pytest.skip("timing under a tracer (coverage)")
+    lim = LateralLimiter()
+    lim.reset(0.0)
+    step = lim.step
+    timer = timeit.Timer(lambda: step(DT, 0.3, 20.0, 0.05))
+    per_call = [t / 2000 for t in timer.repeat(repeat=7, number=2000)]
+    assert statistics.median(per_call) < 5e-6       # measured ~1.1 us (the lambda included)
