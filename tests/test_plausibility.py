@@ -384,10 +384,16 @@ def test_step_cost():
     mon = PlausibilityMonitor(vehicle=CAR)
     rows = run_of("ttc-sine-0.01")[100:1000]
     args = [tuple(map(float, r[1:])) for r in rows]
-    it = iter(args * 200)
+    it = iter(args * 400)
     step = mon.step
-    per = min(timeit.repeat(lambda: step(DT, *next(it)), number=1000, repeat=15)) / 1000
-    assert per < 30e-6   # measured about 6 us here; the bound leaves room for a loaded machine
+    # The machine is shared: compare with a plain 100-iteration loop timed in alternation
+    # (the step costs 2.5-5 such loops; both grow alike under load).
+    pers, loops = [], []
+    for _ in range(15):
+        pers.append(timeit.timeit(lambda: step(DT, *next(it)), number=1000) / 1000)
+        loops.append(timeit.timeit("s = 0\nfor i in range(100): s += i", number=1000) / 1000)
+    per, loop = min(pers), min(loops)
+    assert per < 8.0 * loop
 
 
 # ---- the real Ford Fusion logs (candump -L), decoded with dbc/ford_fusion.map.toml

@@ -36,7 +36,7 @@ sets when the evidence reaches the threshold (a single glitch does not; a signal
 more than half the ticks does), and clears after t_off of continuously good ticks.  The
 reason is the one that set the flag.
 
-Pure, plain floats; about 6 us a step (tests/test_plausibility.py measures it).
+Pure, plain floats; about 6-8 us a step on an idle core (measured under load: see the doc).
 """
 
 from __future__ import annotations
@@ -64,7 +64,6 @@ __all__ = [
 
 ROLES = ("yaw_rate", "lat_accel", "speed", "steer_angle", "eps_torque", "driver_torque")
 REQUIRED = ROLES[:4]
-_YAW, _LAT, _SPEED, _STEER, _EPS, _DRIVER = range(6)
 _REASON_BITS = 3
 
 PAIR_YAW_LAT = 1      # r vs a_y/v disagree
@@ -112,7 +111,7 @@ class PlausibilityParams:
     """Physical bounds, rate limits, stuck and consistency settings, debounce times.
 
     Defaults: a road car (|psi'| <= 2 rad/s, |a_y| <= 15 m/s^2 = 1.5 g, reverse down to
-    -10 m/s, 70 m/s = 252 km/h, three turns of the wheel each way), with rate limits
+    -10 m/s, 70 m/s = 252 km/h, 600 deg of steering wheel each way), with rate limits
     several times what one does (yaw acceleration 10 rad/s^2, lateral jerk 300 m/s^3,
     20 m/s^2 = 2 g of speed change, 25 rad/s = 1400 deg/s at the steering wheel) and a
     jump allowance of a few quanta and noise sigmas of real sensors.  The bank allowance
