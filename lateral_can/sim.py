@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hil.plant import Emulator, EmulatorParams
+from hil.sensors import Truth
 
 from .can.codec import RoleStore
 from .can.signal_map import load_interface
@@ -28,6 +29,12 @@ from .scenarios import Scenario
 
 DEG = 180.0 / math.pi
 DEFAULT_MAP = Path(__file__).resolve().parents[1] / "dbc" / "lateral_can.map.toml"
+# The roles the tick reads (InputReader): the emulator samples only these; the noise of the
+# others is still drawn, so the run is the one with every role, bit for bit.  A reader of
+# more roles (a supervisor) adds them here; tests/test_sim.py checks both.
+READ_ROLES = ("yaw_rate", "lat_accel", "speed", "steer_angle", "eps_torque", "driver_torque", "eps_state",
+              "path_lat_error", "path_heading_error", "path_curvature", "path_curvature_rate",
+              "command_mode", "command_angle")
 
 
 @dataclass(frozen=True)
@@ -37,6 +44,7 @@ class SimConfig:
     dt: float = 0.01            # controller period, s
     seed: int = 0
     signal_map: Path = DEFAULT_MAP   # role timeouts (the vehicle interface the service would use)
+    roles: tuple[str, ...] | None = READ_ROLES   # the sensor roles the car produces (None: all)
 
 
 class SimResult(NamedTuple):
@@ -55,21 +63,32 @@ def role_store(signal_map: Path = DEFAULT_MAP) -> RoleStore:
     return RoleStore({name: role.timeout for name, role in smap.roles.items()})
 
 
+_T = {name: i for i, name in enumerate(Truth._fields)}
+
+
 class Recorder:
-    """The trace of a closed-loop run, one row per tick: plant truth beside the chain's output."""
+    """The trace of a closed-loop run, one row per tick: plant truth beside the chain's output.
+
+    A row keeps the Truth and the chain's figures as they are; trace() makes the columns."""
 
     def __init__(self) -> None:
         self.rows: list[tuple] = []
         self.work: list[float] = []
 
-    def add(self, t: float, x, out, work: float) -> None:
-        self.rows.append((t, x.v, x.kappa, x.bank, x.e_y, x.e_psi, x.beta, x.yaw_rate, x.theta, out.theta_des,
-                          out.torque, x.torque, out.beta, out.bank_angle, out.kappa_est, out.disturbance,
-                          x.aligning + x.driver_torque, float(out.valid), float(out.mode)))
+    def add(self, t: float, x: Truth, out, work: float) -> None:
+        self.rows.append((t, x, out.theta_des, out.torque, out.beta, out.bank_angle, out.kappa_est,
+                          out.disturbance, out.valid, out.mode))
         self.work.append(work)
 
     def trace(self) -> dict[str, np.ndarray]:
-        columns = np.asarray(self.rows, dtype=float).reshape(-1, len(_TRACE)).T
+        rows = self.rows
+        x = np.asarray([r[1] for r in rows], dtype=float).reshape(-1, len(Truth._fields)).T
+        out = np.asarray([r[2:] for r in rows], dtype=float).reshape(-1, 8).T
+        theta_des, torque, beta, bank, kappa, dist, valid, mode = out
+        columns = (np.asarray([r[0] for r in rows], dtype=float), x[_T["v"]], x[_T["kappa"]], x[_T["bank"]],
+                   x[_T["e_y"]], x[_T["e_psi"]], x[_T["beta"]], x[_T["yaw_rate"]], x[_T["theta"]], theta_des,
+                   torque, x[_T["torque"]], beta, bank, kappa, dist, x[_T["aligning"]] + x[_T["driver_torque"]],
+                   valid, mode)
         return dict(zip(_TRACE, columns))
 
     def result(self, scenario: Scenario, dt: float, extra: Mapping[str, float] | None = None) -> SimResult:
@@ -83,28 +102,30 @@ class Recorder:
 def run(spec: Mapping, config: SimConfig = SimConfig()) -> SimResult:
     """Run one scenario (a spec as hil.scenario.load returns it)."""
     scenario = Scenario.from_spec(spec)
-    emu = Emulator(spec, config.emulator, seed=config.seed)
+    emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles)
     chain = Chain(config.chain)
     store = role_store(config.signal_map)
     reader = InputReader(store)
     index, values, times = store.index, store.values, store.times
     rec = Recorder()
+    dt, step, read, chain_step, add, clock, off = config.dt, emu.step, reader.read, chain.step, rec.add, \
+        time.perf_counter, Mode.OFF
     torque, active, sent_at = 0.0, False, -math.inf
-    for k in range(int(round(scenario.duration / config.dt))):
-        t = k * config.dt
-        res = emu.step(t, torque, active, sent_at)
-        for role, ts, value in res.samples:
+    for k in range(int(round(scenario.duration / dt))):
+        t = k * dt
+        samples, truth = step(t, torque, active, sent_at)
+        for role, ts, value in samples:
             i = index.get(role)
             if i is not None:
                 values[i] = value
                 times[i] = ts
-        t0 = time.perf_counter()
-        out = chain.step(config.dt, reader.read(t, torque).chain)
-        work = time.perf_counter() - t0
-        active = out.mode != Mode.OFF and out.valid      # as the service sends it
+        t0 = clock()
+        out = chain_step(dt, read(t, torque).chain)
+        work = clock() - t0
+        active = out.mode != off and out.valid      # as the service sends it
         torque, sent_at = (out.torque if active else 0.0), t
-        rec.add(t, res.truth, out, work)
-    return rec.result(scenario, config.dt)
+        add(t, truth, out, work)
+    return rec.result(scenario, dt)
 
 
 def metrics_from_car_log(spec: Mapping, log: list[tuple], dt: float = 0.01) -> dict[str, float]:

@@ -1,0 +1,80 @@
+"""The in-process closed loop: the roles it produces, determinism by seed, the recorder."""
+
+import numpy as np
+import pytest
+
+from lateral_can.inputs import InputReader
+from lateral_can.scenarios import load
+from lateral_can.sim import READ_ROLES, Recorder, SimConfig, role_store, run
+
+
+class _Recording(dict):
+    """A role index that notes every role looked up in it."""
+
+    def __init__(self, items):
+        super().__init__(items)
+        self.asked: set[str] = set()
+
+    def get(self, key, default=None):
+        self.asked.add(key)
+        return super().get(key, default)
+
+    def __getitem__(self, key):
+        self.asked.add(key)
+        return super().__getitem__(key)
+
+
+def test_the_reader_reads_only_the_roles_the_sim_produces():
+    store = role_store()
+    store.index = _Recording(store.index)
+    InputReader(store)
+    assert store.index.asked and store.index.asked <= set(READ_ROLES), store.index.asked - set(READ_ROLES)
+
+
+def short(name, seconds):
+    return {**load(name), "duration": seconds}
+
+
+@pytest.mark.parametrize("name, seconds", [("ttc-ramp-0.003", 6.0), ("sac-square-18", 3.0)])
+def test_producing_only_the_read_roles_changes_nothing(name, seconds):
+    """The sim's car produces only READ_ROLES: the trace is the one with every role, to the bit."""
+    spec = short(name, seconds)
+    a, b = run(spec, SimConfig(seed=2)), run(spec, SimConfig(seed=2, roles=None))
+    assert a.trace.keys() == b.trace.keys()
+    for key in a.trace:
+        assert a.trace[key].tobytes() == b.trace[key].tobytes(), key
+    assert np.isfinite(a.trace["torque"]).all() and np.abs(a.trace["torque"]).max() > 0.5
+
+
+def test_same_seed_same_run_other_seed_other_noise():
+    spec = short("ttc-ramp-0.003", 3.0)
+    a, b, c = (run(spec, SimConfig(seed=s)) for s in (5, 5, 6))
+    assert a.trace["torque"].tobytes() == b.trace["torque"].tobytes()
+    assert a.trace["beta_est"].tobytes() == b.trace["beta_est"].tobytes()
+    assert not np.array_equal(a.trace["torque"], c.trace["torque"])
+
+
+def test_recorder_columns():
+    """Each trace column is its field of the truth or of the chain's output (or their sum:
+    the true load), row by row, to the bit."""
+    from hil import Emulator
+    from lateral_can.chain import Chain, ChainInput, ChainParams, Mode
+    from lateral_can.sim import _TRACE
+
+    spec = short("ttc-ramp-0.003", 1.0)
+    emu, chain, rec = Emulator(spec), Chain(ChainParams()), Recorder()
+    want = []
+    for k in range(20):
+        t = 0.01 * k
+        x = emu.step(t, 1.0, True, t - 0.01).truth
+        mode = Mode.CASCADE if k % 7 else Mode.OFF
+        out = chain.step(0.01, ChainInput(0.01 * k, 0.5, 20.0, 0.02, 1.0, 0.01, 0.001, 0.002, 0.0, mode, 0.0, 0.0))
+        rec.add(t, x, out, 1e-5)
+        want.append((t, x.v, x.kappa, x.bank, x.e_y, x.e_psi, x.beta, x.yaw_rate, x.theta, out.theta_des,
+                     out.torque, x.torque, out.beta, out.bank_angle, out.kappa_est, out.disturbance,
+                     x.aligning + x.driver_torque, float(out.valid), float(out.mode)))
+    tr = rec.trace()
+    assert list(tr) == list(_TRACE)
+    for key, column in zip(_TRACE, np.asarray(want, dtype=float).T):
+        assert tr[key].tobytes() == column.tobytes(), key
+    assert set(tr["mode"]) == {0.0, 2.0} and np.isnan(tr["theta_des"]).any() and np.isfinite(tr["theta_des"]).any()
