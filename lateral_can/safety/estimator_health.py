@@ -5,7 +5,7 @@ Checked at every tick, first hit reported:
 1. the EKF's own ``diverged`` flag (it reset itself this tick);
 2. covariance blow-up: P[beta, beta] or P[F_b, F_b] non-finite, <= 0, or above its bound
    (defaults 0.1 rad and 5000 N standard deviation: 3.2x and 2.5x the EKF's initial ones,
-   14x and 17x what it converges to in the shipped scenarios);
+   160x and 16-30x what it converges to in the shipped scenarios);
 3. innovation far outside its bound: the normalised innovation squared of a scalar update
    is chi-square with 1 dof when the filter is consistent, so one sample above 10.83
    (p = 0.001) is no fault, but ``nis_count`` of the last ``nis_window`` are (5 of 10: a
@@ -78,13 +78,8 @@ class EstimatorHealth:
 
     def __init__(self, params: EstimatorHealthParams = EstimatorHealthParams()) -> None:
         self.params = params
-        self._thr = params.nis_threshold
-        self._mask = (1 << params.nis_window) - 1
-        self._n = params.nis_count
-        self._var_beta = params.max_beta_std ** 2
-        self._var_bank = params.max_bank_force_std ** 2
-        self._dmax = params.max_disturbance
-        self._dticks = params.disturbance_ticks
+        self._k = (params.nis_threshold, (1 << params.nis_window) - 1, params.nis_count, params.max_beta_std ** 2,
+                   params.max_bank_force_std ** 2, params.max_disturbance, params.disturbance_ticks)
         self.reset()
 
     def reset(self) -> None:
@@ -93,28 +88,28 @@ class EstimatorHealth:
         self._smo_run = 0
 
     def step(self, ekf: EkfOutput, smo: SmoResult) -> Health:
+        thr, mask, n, var_beta, var_bank, d_max, d_ticks = self._k
         yaw_bits, lat_bits = self._yaw_bits, self._lat_bits
         if ekf[5]:  # valid: the updates ran and the NIS are this tick's
-            thr, mask = self._thr, self._mask
             yaw_bits = ((yaw_bits << 1) | (not ekf[7] <= thr)) & mask
             lat_bits = ((lat_bits << 1) | (not ekf[8] <= thr)) & mask
             self._yaw_bits, self._lat_bits = yaw_bits, lat_bits
         d = smo[2]
-        run = self._smo_run + 1 if not abs(d) <= self._dmax else 0
+        run = self._smo_run + 1 if not abs(d) <= d_max else 0
         self._smo_run = run
         n_yaw, n_lat = yaw_bits.bit_count(), lat_bits.bit_count()
         p_beta, p_bank = ekf[10], ekf[9]
         if ekf[6]:
             reason, value = DIVERGED, _NAN
-        elif not 0.0 < p_beta <= self._var_beta:
+        elif not 0.0 < p_beta <= var_beta:
             reason, value = BETA_VAR, p_beta
-        elif not 0.0 < p_bank <= self._var_bank:
+        elif not 0.0 < p_bank <= var_bank:
             reason, value = BANK_VAR, p_bank
-        elif n_yaw >= self._n:
+        elif n_yaw >= n:
             reason, value = NIS_YAW, float(n_yaw)
-        elif n_lat >= self._n:
+        elif n_lat >= n:
             reason, value = NIS_LAT, float(n_lat)
-        elif run >= self._dticks:
+        elif run >= d_ticks:
             reason, value = DISTURBANCE, d
         else:
             return new_tuple(Health, (True, None, 0, n_yaw, n_lat, _NAN))

@@ -109,9 +109,9 @@ class LateralLimiter:
             raise ValueError("lateral_limits: the vehicle model oversteers (K_us < 0); the steady-state "
                              "curvature of an angle is undefined above its critical speed")
         self.params = params
-        self._d0, self._d1, self._df = ss.d0, ss.d1, ss.df
-        self._ratio = vehicle.steering_ratio
-        self._inv_ratio = 1.0 / vehicle.steering_ratio
+        # step()'s constants in one tuple (one attribute load)
+        self._k = (params.min_speed, params.max_lat_accel, params.max_lat_jerk, params.max_angle,
+                   params.max_angle_rate, ss.d0, ss.d1, ss.df, vehicle.steering_ratio, 1.0 / vehicle.steering_ratio)
         self.reset()
 
     def reset(self, theta: float = 0.0) -> None:
@@ -126,45 +126,43 @@ class LateralLimiter:
         theta_prev = self._theta
         if not (dt > 0.0 and isfinite(dt + theta_des + speed + bank_angle)):
             return new_tuple(LimitedAngle, (theta_prev, 0, theta_des, self._lat, self._kappa, False))
-        p = self.params
-        ratio, df = self._ratio, self._df
+        v_min, a_max, j_max, m, rate, d0, d1, df, ratio, inv_ratio = self._k
         f = G * _sin(bank_angle)
         q = speed * speed
-        den = self._d0 + self._d1 * q       # d(delta)/d(kappa) of the steady-state model
+        den = d0 + d1 * q                   # d(delta)/d(kappa) of the steady-state model
         theta = theta_des
         limits = 0
-        if speed >= p.min_speed:
+        if speed >= v_min:
             gain = ratio * den / q          # d(theta)/d(v^2 kappa)
             base = ratio * df * f + gain * f
-            a_max = p.max_lat_accel * gain
-            if theta > base + a_max:
-                theta = base + a_max
+            da = a_max * gain
+            if theta > base + da:
+                theta = base + da
                 limits = _LAT_ACCEL
-            elif theta < base - a_max:
-                theta = base - a_max
+            elif theta < base - da:
+                theta = base - da
                 limits = _LAT_ACCEL
-            j = p.max_lat_jerk * dt * gain
+            j = j_max * dt * gain
             if theta > theta_prev + j:
                 theta = theta_prev + j
                 limits |= _LAT_JERK
             elif theta < theta_prev - j:
                 theta = theta_prev - j
                 limits |= _LAT_JERK
-        m = p.max_angle
         if theta > m:
             theta = m
             limits |= _ANGLE
         elif theta < -m:
             theta = -m
             limits |= _ANGLE
-        r = p.max_angle_rate * dt
+        r = rate * dt
         if theta > theta_prev + r:
             theta = theta_prev + r
             limits |= _ANGLE_RATE
         elif theta < theta_prev - r:
             theta = theta_prev - r
             limits |= _ANGLE_RATE
-        kappa = (theta * self._inv_ratio - df * f) / den
+        kappa = (theta * inv_ratio - df * f) / den
         lat = q * kappa - f
         if not isfinite(theta + lat):  # absurd but finite input (v^2 overflows)
             return new_tuple(LimitedAngle, (theta_prev, 0, theta_des, self._lat, self._kappa, False))
