@@ -6,7 +6,7 @@ import math
 import os
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from lateral_can.safety.override import DriverOverride, OverrideOutput, OverrideParams
@@ -15,6 +15,8 @@ NAN, INF = math.nan, math.inf
 DT = 0.01
 _MUTMUT = "MUTANT_UNDER_TEST" in os.environ
 PROPS = settings(max_examples=200 if _MUTMUT else 1000, deadline=None, derandomize=_MUTMUT,
+                 database=None if _MUTMUT else settings.default.database,
+                 phases=[Phase.explicit, Phase.generate] if _MUTMUT else tuple(Phase),
                  suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -29,6 +31,13 @@ def flags(outs):
 def test_defaults():
     p = OverrideParams()
     assert (p.threshold, p.min_duration, p.release, p.release_duration) == (2.0, 0.06, 1.0, 0.2)
+    assert DriverOverride(p).params is p
+
+
+def test_a_tick_of_exactly_the_duration_counts():
+    det = DriverOverride()
+    assert det.step(0.06 - 1e-9, 3.0).onset
+    assert det.step(0.2 - 1e-9, 0.0).released
 
 
 @pytest.mark.parametrize("name, value, message", [

@@ -7,7 +7,7 @@ import math
 import os
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from lateral_can.safety.flags import Limit
@@ -19,9 +19,11 @@ DT = 0.01
 MAX, UP, DOWN, RT, MEAS = Limit.TORQUE_MAX, Limit.TORQUE_RATE_UP, Limit.TORQUE_RATE_DOWN, Limit.TORQUE_RT, Limit.TORQUE_MEASURED
 HOLD, RAMP = Limit.OVERRUN_HOLD, Limit.RAMP_DOWN
 
-# Under mutmut every surviving mutant reruns this file: fewer, derandomized examples there.
+# Under mutmut every mutant reruns this file: fewer, derandomized examples and no shrinking there.
 _MUTMUT = "MUTANT_UNDER_TEST" in os.environ
 PROPS = settings(max_examples=150 if _MUTMUT else 600, deadline=None, derandomize=_MUTMUT,
+                 database=None if _MUTMUT else settings.default.database,
+                 phases=[Phase.explicit, Phase.generate] if _MUTMUT else tuple(Phase),
                  suppress_health_check=[HealthCheck.too_slow])
 SLOW = settings(max_examples=200_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -416,12 +418,30 @@ def _fails(limits, ticks, sent):
     ([(DT, 20.0, 20.0, True)] * 4 + [(NAN, 0.0, 0.0, False)], [10.0, 20.0, 30.0, 40.0, 39.0], "ramp_down"),
     ([(DT, 20.0, 20.0, True)] * 4 + [(DT, 0.0, 0.0, False, True)] * 3, [10.0, 20.0, 30.0, 40.0, 20.0, 1.0, 0.5],
      "fault_ramp"),
+    ([(DT, 20.0, 20.0, True)] * 4 + [(NAN, 0.0, 0.0, False, True)] * 2, [10.0, 20.0, 30.0, 40.0, 26.0, 12.0],
+     "fault_ramp"),
 ])
 def test_checker_finds_the_violation(ticks, sent, name):
     lim = TorqueLimits(max_rt_delta=15.0) if name == "rt" else TorqueLimits(max_torque_error=100.0)
     if name == "measured":
         lim = TorqueLimits()
     assert name in _fails(lim, ticks, sent)
+
+
+def test_checker_fault_ramp_counts_ticks_not_torque():
+    ticks = [Tick(DT, 20.0, 20.0, True)] * 4 + [Tick(DT, 0.0, 0.0, False, True)] * 3
+    lim = TorqueLimits(rate_down=100.0, max_torque_error=100.0)
+    late = [10.0, 20.0, 30.0, 40.0, 39.0, 38.0, 38.0 - 40.0 / 3]      # a step each tick, but not zero at the third
+    assert violations(lim, ticks, late) == [(4, "fault_ramp"), (5, "fault_ramp"), (6, "fault_ramp")]
+    assert violations(lim, ticks, [10.0, 20.0, 30.0, 40.0, 26.0 + 2 / 3, 13.0 + 1 / 3, 0.0]) == []
+
+
+def test_checker_rounding_slack():
+    lim = TorqueLimits(max_torque_error=100.0)
+    tol = 1e-9 * (1.0 + 42.0)
+    ticks = [Tick(DT, 50.0, 50.0, True)] * 5
+    assert violations(lim, ticks, [10.0, 20.0, 30.0, 40.0, 42.0 + tol]) == []
+    assert violations(lim, ticks, [10.0, 20.0, 30.0, 40.0, 42.0 + 1.01 * tol]) == [(4, "max")]
 
 
 def test_checker_accepts_the_exact_limits_and_its_window_and_reset():

@@ -283,7 +283,7 @@ class CheckState(NamedTuple):
     elapsed: float = 0.0
     measured: tuple[float, ...] = ()
     fault_torque: float = 0.0     # |torque| when the fault ramp started
-    fault_ticks: int = -1         # ticks of the fault ramp so far, -1 when none
+    fault_ticks: int = 0          # ticks of the fault ramp so far, 0 when none
 
 
 def check_tick(limits: TorqueLimits, state: CheckState, tick: Tick,
@@ -308,11 +308,11 @@ def check_tick(limits: TorqueLimits, state: CheckState, tick: Tick,
         sample = tick.measured if math.isfinite(tick.measured) else 0.0
         measured = measured[1:] + (sample,)
     if not tick.allowed:
-        if fault_ticks < 0 and tick.fault_ramp:
-            fault_ticks, fault_torque = 0, abs(last)
+        if fault_ticks == 0 and tick.fault_ramp:
+            fault_torque = abs(last)
         if torque * last < 0.0 or abs(torque) > abs(last):
             failed.append("not_allowed")
-        if fault_ticks >= 0:
+        if fault_ticks or tick.fault_ramp:
             fault_ticks += 1
             step = max(down, fault_torque / limits.fault_ramp_ticks)
             expected = 0.0 if fault_ticks >= limits.fault_ramp_ticks else max(abs(last) - step, 0.0)
@@ -321,7 +321,7 @@ def check_tick(limits: TorqueLimits, state: CheckState, tick: Tick,
         elif abs(abs(torque) - (max(abs(last) - down, 0.0) if dt_ok else abs(last))) > tol:
             failed.append("ramp_down")
     else:
-        fault_ticks = -1
+        fault_ticks = 0
         if not dt_ok:
             if torque != last:
                 failed.append("bad_dt")
@@ -349,7 +349,7 @@ def check_tick(limits: TorqueLimits, state: CheckState, tick: Tick,
         if elapsed >= limits.rt_window - _WINDOW_TOL:
             anchor, elapsed = torque, 0.0
     if not tick.allowed and torque == 0.0:
-        return failed, CheckState(0.0, 0.0, 0.0, measured, 0.0, -1)
+        return failed, CheckState(0.0, 0.0, 0.0, measured, 0.0, 0)
     return failed, CheckState(torque, anchor, elapsed, measured, fault_torque, fault_ticks)
 
 
