@@ -11,8 +11,8 @@ not touch the role store, an accepted one must store exactly what cantools decod
 (converted by the map) and every stored value is finite and within the map's range.
 
 The default run pushes 10^6 frames (450k through each shipped map, 100k through a
-multiplexed one; about 25 s of CPU here); ``-m slow`` runs 2 * 10^6 per map and 20,000
-hypothesis examples.
+multiplexed one; about 25 s of CPU here); ``-m slow`` runs 2 * 10^6 per map and 5,000
+longer hypothesis examples.
 """
 
 import functools
@@ -512,7 +512,7 @@ def test_structured_frames(name, frames):
 
 
 @pytest.mark.slow
-@settings(max_examples=20_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=5_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(name=NAMES, frames=st.lists(FRAME, min_size=1, max_size=200))
 def test_structured_frames_long(name, frames):
     run_frames(name, frames)

@@ -28,8 +28,9 @@ from the pre-resolved cantools ``Message`` objects, and for each message one sma
 function is generated at construction that reads the frame as one integer and shifts
 every mapped signal out with its constants inlined (no per-call masks, dicts or choice
 lookups); for a multiplexed message it first reads the multiplexer and branches on the
-page, so messages without one run the same code as before.  The results equal ``Message.decode(decode_choices=False, scaling=True,
-allow_excess=False)`` and ``Message.encode(strict=False)`` (the tests check both);
+page, so messages without one get no extra work.  The results equal
+``Message.decode(decode_choices=False, scaling=True, allow_excess=False)`` and
+``Message.encode(strict=False)`` (the tests check both);
 cantools' generic decode costs about 4 us a frame here, which would leave no room for
 the checks.
 
