@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from hil.plant import Emulator
 from lateral_can.chain import Chain, Mode
-from lateral_can.estimation.ekf import EkfOutput, EkfParams
+from lateral_can.estimation.ekf import EkfOutput, EkfParams, LateralEkf
 from lateral_can.estimation.smo import SmoResult
 from lateral_can.inputs import InputReader
 from lateral_can.safety import estimator_health as eh
@@ -275,14 +275,20 @@ def test_closed_loop_sensor_faults_detected_within_6_ticks(scenario, fault):
 
 
 def test_step_cost():
+    """About 1.5 us in EKF-step units of 8.9 us (docs/performance.md): 0.17 of the EKF's step.  The machine is
+    shared: timed in alternation with the EKF, both grow alike under load."""
     if sys.gettrace() is not None:
         pytest.skip("timing under a tracer (coverage)")
     mon = EstimatorHealth()
     e, s = ekf_out(), GOOD_SMO
-    step = mon.step
-    timer = timeit.Timer(lambda: step(e, s))
-    per_call = [t / 2000 for t in timer.repeat(repeat=7, number=2000)]
-    assert statistics.median(per_call) < 1e-5       # measured 0.9 us idle (the lambda included); the machine is shared
+    ekf = LateralEkf()
+    ekf.step(DT, 0.1, 2.0, 20.0, 0.01)
+    step, ekf_step = mon.step, ekf.step
+    ours, ref = [], []
+    for _ in range(15):
+        ours.append(timeit.timeit(lambda: step(e, s), number=1000) / 1000)
+        ref.append(timeit.timeit(lambda: ekf_step(DT, 0.1, 2.0, 20.0, 0.01), number=1000) / 1000)
+    assert statistics.median(ours) < 0.3 * statistics.median(ref)
 
 
 def test_health_is_a_namedtuple_with_the_documented_fields():

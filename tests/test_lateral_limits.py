@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from hil.plant import Emulator
 from lateral_can.chain import Chain, Mode
 from lateral_can.control.feedforward import SteadyStateGains
+from lateral_can.estimation.ekf import LateralEkf
 from lateral_can.inputs import InputReader
 from lateral_can.models.vehicle import G, VehicleParams, bank_angle
 from lateral_can.safety.flags import Limit
@@ -237,9 +238,7 @@ def kappa_of(theta, v, f):
     return (theta / RATIO - SS.df * f) / (SS.d0 + SS.d1 * v * v)
 
 
-@settings(max_examples=1000, deadline=None)
-@given(st.floats(-10.0, 10.0), st.lists(sample, min_size=1, max_size=40))
-def test_property_bounds_hold_for_any_input_sequence(theta0, seq):
+def check_bounds(theta0, seq):
     lim = LateralLimiter()
     lim.reset(theta0)
     m, rate, eps = L_MAX.max_angle, L_MAX.max_angle_rate, 1e-9
@@ -265,6 +264,19 @@ def test_property_bounds_hold_for_any_input_sequence(theta0, seq):
             if lo <= hi:                                 # 3 m/s^2 reachable within the jerk and rate bounds
                 assert abs(out.lat_accel) <= L_MAX.max_lat_accel * (1 + eps) + 1e-9
         prev = out.theta
+
+
+@settings(max_examples=1000, deadline=None)
+@given(st.floats(-10.0, 10.0), st.lists(sample, min_size=1, max_size=40))
+def test_property_bounds_hold_for_any_input_sequence(theta0, seq):
+    check_bounds(theta0, seq)
+
+
+@pytest.mark.slow
+@settings(max_examples=30000, deadline=None)
+@given(st.floats(-10.0, 10.0), st.lists(sample, min_size=1, max_size=120))
+def test_property_bounds_hold_for_any_input_sequence_long(theta0, seq):
+    check_bounds(theta0, seq)
 
 
 @settings(max_examples=1000, deadline=None)
@@ -470,11 +482,17 @@ def test_angle_mode_requests_under_the_iso_limits(name):
 
 
 def test_step_cost():
+    """About 1.7 us (pass-through) to 2.2 us (ISO clips) in EKF-step units of 8.9 us (docs/performance.md): 0.19
+    and 0.25 of the EKF's step.  The machine is shared: timed in alternation with the EKF, both grow alike."""
     if sys.gettrace() is not None:
         pytest.skip("timing under a tracer (coverage)")
     lim = LateralLimiter()
     lim.reset(0.0)
-    step = lim.step
-    timer = timeit.Timer(lambda: step(DT, 0.3, 20.0, 0.05))
-    per_call = [t / 2000 for t in timer.repeat(repeat=7, number=2000)]
-    assert statistics.median(per_call) < 5e-6       # measured ~1.1 us (the lambda included)
+    ekf = LateralEkf()
+    ekf.step(DT, 0.1, 2.0, 20.0, 0.01)
+    step, ekf_step = lim.step, ekf.step
+    ours, ref = [], []
+    for _ in range(15):
+        ours.append(timeit.timeit(lambda: (step(DT, 2.0, 20.0, 0.05), step(DT, -2.0, 20.0, 0.05)), number=1000) / 2000)
+        ref.append(timeit.timeit(lambda: ekf_step(DT, 0.1, 2.0, 20.0, 0.01), number=1000) / 1000)
+    assert statistics.median(ours) < 0.4 * statistics.median(ref)
