@@ -318,14 +318,14 @@ def check_tick(limits: TorqueLimits, state: CheckState, tick: Tick,
             expected = 0.0 if fault_ticks >= limits.fault_ramp_ticks else max(abs(last) - step, 0.0)
             if abs(abs(torque) - expected) > tol:
                 failed.append("fault_ramp")
-        elif abs(abs(torque) - (max(abs(last) - down, 0.0) if dt_ok else abs(last))) > tol:
+        elif abs(abs(torque) - max(abs(last) - down, 0.0)) > tol:      # down is 0 for a bad dt: a hold
             failed.append("ramp_down")
     else:
         fault_ticks = 0
         if not dt_ok:
             if torque != last:
                 failed.append("bad_dt")
-            return failed, CheckState(last, anchor, elapsed, measured, fault_torque, fault_ticks)
+            return failed, CheckState(last, anchor, elapsed, measured)
         if tick.hold and (torque * last < 0.0 or abs(torque) > abs(last)):
             failed.append("hold")
         if torque * last < 0.0:
@@ -349,7 +349,7 @@ def check_tick(limits: TorqueLimits, state: CheckState, tick: Tick,
         if elapsed >= limits.rt_window - _WINDOW_TOL:
             anchor, elapsed = torque, 0.0
     if not tick.allowed and torque == 0.0:
-        return failed, CheckState(0.0, 0.0, 0.0, measured, 0.0, 0)
+        return failed, CheckState(measured=measured)
     return failed, CheckState(torque, anchor, elapsed, measured, fault_torque, fault_ticks)
 
 
