@@ -249,6 +249,16 @@ def test_fault_ramp_latches_and_ignores_dt():
     assert torques(run(g, [(DT, 0.0, 30.0, False, True)] * 3)) == [20.0, 10.0, 0.0]
 
 
+def test_fault_ramp_is_exactly_zero_at_the_third_tick():
+    g = TorqueGate(TorqueLimits(rate_down=100.0))
+    prime(g, 35.592)                           # 35.592 - 3 * (35.592 / 3) leaves 3.6e-15 in floats
+    outs = run(g, [(DT, 0.0, 0.0, False, True)] * 3)
+    assert outs[2].torque == 0.0 and outs[1].torque == pytest.approx(35.592 / 3)
+    g = TorqueGate()
+    prime(g, 42.0)                             # a dt of inf: the fault step alone, not max_dt's 40 N m
+    assert torques(run(g, [(INF, 0.0, 0.0, False, True)] * 3)) == [28.0, 14.0, 0.0]
+
+
 def test_fault_ramp_escalates_a_normal_ramp_and_one_tick_ramp():
     g = TorqueGate(TorqueLimits(rate_down=100.0))
     prime(g, 42.0)
