@@ -115,11 +115,25 @@ def test_frame_copied_to_another_id_fails(codec):
 
 
 def test_skipped_counter_is_flagged_and_resynchronises(codec):
-    results = [codec.decode(dynamics(codec, counter=c), 0.01 * i).reason
+    results = [codec.decode(dynamics(codec, yaw=float(i), counter=c), 0.01 * i).reason
                for i, c in enumerate([5, 6, 8, 9, 9, 10])]
-    # 8 skips 7 (discarded, new reference 8); 9 fine; a repeated 9 is discarded; 10 fine
+    # 8 skips 7 (discarded, new reference 8); 9 fine; a repeated 9 with new data is discarded; 10 fine
     assert results == [None, None, "counter", None, "counter", None]
     assert codec.stats("VEHICLE_DYNAMICS").rejected["counter"] == 2
+
+
+def test_a_byte_for_byte_copy_is_a_duplicate_not_a_bad_frame(codec):
+    frame = dynamics(codec, counter=3)
+    assert codec.decode(frame, 0.00).reason is None
+    for k in range(1, 20):                    # a flood of copies: discarded, counted, no bad run, no refresh
+        assert codec.decode(frame, 0.001 * k).reason == "duplicate"
+    assert codec.consecutive_bad("VEHICLE_DYNAMICS") == 0 and codec.store.time("yaw_rate") == 0.0
+    assert codec.stats("VEHICLE_DYNAMICS").rejected["duplicate"] == 19
+    assert codec.decode(dynamics(codec, counter=4), 0.01).reason is None      # the sequence goes on
+    # a sender stuck on one frame: after the message timeout the copy resynchronises once, then is a duplicate
+    late = codec.map.roles["yaw_rate"].timeout + 0.02
+    assert codec.decode(dynamics(codec, counter=4), late).reason is None
+    assert codec.decode(dynamics(codec, counter=4), late + 0.01).reason == "duplicate"
 
 
 def test_counter_wraps_and_a_gap_resynchronises(codec):
@@ -137,7 +151,7 @@ def test_wrong_dlc_is_refused(codec):
     assert codec.decode(frame(0x80, good + b"\x00", is_fd=True), 0.0).reason == "format"
     long = can.Message(arbitration_id=0x80, data=good, is_extended_id=False, dlc=9, check=False)
     assert codec.decode(long, 0.0) == (False, "dlc", "VEHICLE_DYNAMICS")
-    assert codec.stats("VEHICLE_DYNAMICS").rejected == {"format": 1, "dlc": 2, "checksum": 0, "counter": 0}
+    assert codec.stats("VEHICLE_DYNAMICS").rejected == {"format": 1, "dlc": 2, "checksum": 0, "duplicate": 0, "counter": 0}
 
 
 def test_extended_fd_and_remote_frames_with_a_mapped_id_are_refused(codec):
@@ -481,7 +495,7 @@ def test_multiplexed_roles_come_from_their_pages_only(mux_codec):
     assert c.decode(chassis(c, PAGE=3, TEMP=80.0), 0.02) == (True, None, "CHASSIS")
     assert c.decode(chassis(c, PAGE=5), 0.03) == (True, None, "CHASSIS")
     assert (list(s.values), list(s.times)) == before
-    assert c.stats("CHASSIS") == (4, {"format": 0, "dlc": 0, "checksum": 0, "counter": 0, "multiplexer": 0}, {}, 0)
+    assert c.stats("CHASSIS") == (4, {"format": 0, "dlc": 0, "checksum": 0, "duplicate": 0, "counter": 0, "multiplexer": 0}, {}, 0)
 
 
 def test_unknown_multiplexer_value_is_discarded_counted_and_faults(mux_interface, mux_codec):

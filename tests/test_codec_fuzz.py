@@ -29,8 +29,8 @@ from cantools.database import DecodeError
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lateral_can.can.codec import (CHECKSUM, COUNTER, DLC, ERROR_FRAME, FORMAT, MULTIPLEXER, NONFINITE, RANGE,
-                                   UNMAPPED, Codec)
+from lateral_can.can.codec import (CHECKSUM, COUNTER, DLC, DUPLICATE, ERROR_FRAME, FORMAT, MULTIPLEXER, NONFINITE,
+                                   RANGE, UNMAPPED, Codec)
 from lateral_can.can.signal_map import load_interface, parse_signal_map
 from test_codec import MUX_DBC, MUX_MAP
 
@@ -124,6 +124,7 @@ class _Expected:
     def reset(self):
         self.last = -1
         self.last_t = -math.inf
+        self.last_data = b""
 
 
 class Oracle:
@@ -158,9 +159,11 @@ class Oracle:
         if e.check is not None and data[e.ck_byte] != e.check(f.arbitration_id, data):
             return CHECKSUM
         if e.cnt_shift is not None:
+            if t - e.last_t <= e.gap and bytes(data) == e.last_data:
+                return DUPLICATE
             c = (int.from_bytes(data, "little") >> e.cnt_shift) % e.cnt_mod
             in_sequence = e.last < 0 or t - e.last_t > e.gap or c == (e.last + 1) % e.cnt_mod
-            e.last, e.last_t = c, t
+            e.last, e.last_t, e.last_data = c, t, bytes(data)
             if not in_sequence:
                 return COUNTER
         try:
@@ -220,7 +223,7 @@ class Oracle:
             rejected.update(st_.rejected)
             accepted += st_.accepted
         assert accepted == self.counts["accepted"]
-        for reason in (FORMAT, DLC, CHECKSUM, COUNTER, MULTIPLEXER):
+        for reason in (FORMAT, DLC, CHECKSUM, DUPLICATE, COUNTER, MULTIPLEXER):
             assert rejected[reason] == self.counts[reason], reason
         for e in self.expected.values():     # the whole store: never received, or finite and in range
             for i, *_, codes, si_lo, si_hi in e.roles:

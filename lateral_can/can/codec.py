@@ -13,7 +13,11 @@ the live service, replay and tests share it.  Only mapped IDs are decoded (``ids
    and the first after a silence longer than the message timeout, is accepted and
    resynchronises, as in opendbc) is discarded and counted per message and reason;
    so is a frame of a multiplexed message whose multiplexer value is not a page the
-   DBC defines (``multiplexer``; cantools would raise on it);
+   DBC defines (``multiplexer``; cantools would raise on it).  A frame of a message with
+   a counter that repeats the previous good frame byte for byte within the message
+   timeout (a gateway's or a flood's copy) is discarded as ``duplicate``: it carries
+   nothing new, so it neither refreshes the roles nor counts toward the bad-frame run;
+   a sender stuck on one frame therefore goes stale;
 4. each role's summed value is checked against its plausible range (the DBC min/max
    unless the map gives one; cantools does not check ranges, cantools #634) and for
    being finite: a failing value is counted and its role not updated, so it goes
@@ -72,9 +76,10 @@ DLC = "dlc"
 CHECKSUM = "checksum"
 COUNTER = "counter"
 MULTIPLEXER = "multiplexer"
+DUPLICATE = "duplicate"
 RANGE = "range"
 NONFINITE = "nonfinite"
-FRAME_REASONS = (FORMAT, DLC, CHECKSUM, COUNTER, MULTIPLEXER)
+FRAME_REASONS = (FORMAT, DLC, CHECKSUM, DUPLICATE, COUNTER, MULTIPLEXER)
 VALUE_REASONS = (RANGE, NONFINITE)
 REASONS = (ERROR_FRAME, UNMAPPED) + FRAME_REASONS + VALUE_REASONS
 
@@ -344,7 +349,7 @@ class _Rx:
     """Receive state of one mapped message."""
 
     __slots__ = ("name", "frame_id", "extended", "fd", "dlc", "ck_byte", "ck", "cnt_byte", "cnt_shift",
-                 "cnt_mask", "gap", "last_counter", "last_t", "roles", "decode_roles", "accepted",
+                 "cnt_mask", "gap", "last_counter", "last_t", "last_data", "roles", "decode_roles", "accepted",
                  "rejected", "value_rejects", "consecutive_bad", "results", "clean", "reject", "reasons")
 
     def __init__(self, msg: Message, roles: tuple[_RxRole, ...], gap: float, multiplexer: str | None,
@@ -372,6 +377,7 @@ class _Rx:
     def reset(self) -> None:
         self.last_counter = -1
         self.last_t = -math.inf
+        self.last_data = b""
         self.accepted = 0
         self.rejected = dict.fromkeys(self.reasons, 0)
         self.value_rejects: dict[str, int] = {}
@@ -432,12 +438,16 @@ def _frame_reason(rx: _Rx, msg: can.Message, t: float) -> str | None:
     if rx.ck is not None and data[rx.ck_byte] != rx.ck(rx.frame_id, data):
         return CHECKSUM
     if rx.cnt_byte >= 0:
+        fresh = t - rx.last_t <= rx.gap
+        if fresh and data == rx.last_data:
+            return DUPLICATE
         mask = rx.cnt_mask
         c = (data[rx.cnt_byte] >> rx.cnt_shift) & mask
         last = rx.last_counter
-        in_sequence = last < 0 or t - rx.last_t > rx.gap or c == ((last + 1) & mask)
+        in_sequence = last < 0 or not fresh or c == ((last + 1) & mask)
         rx.last_counter = c
         rx.last_t = t
+        rx.last_data = data
         if not in_sequence:
             return COUNTER
     return None
@@ -568,6 +578,9 @@ class Codec:
             return _UNMAPPED_RESULT
         reason = _frame_reason(rx, msg, t)
         if reason is not None:
+            if reason is DUPLICATE:
+                rx.rejected[DUPLICATE] += 1
+                return rx.results[DUPLICATE]
             return self._reject(rx, reason)
         store = self.store
         bad = rx.decode_roles(msg.data, store.values, store.times, t, rx.reject)
