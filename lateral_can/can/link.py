@@ -37,6 +37,7 @@ import asyncio
 import enum
 import errno
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -157,8 +158,8 @@ def _kernel_says_down(bus: can.BusABC) -> bool:
 
     Needed when the same socket is probed again: its pending ENETDOWN was consumed by the
     first failing call, so a recv on it says nothing while the interface stays down."""
-    if type(bus).__name__ != "SocketcanBus":
-        return False
+    if type(bus).__name__ != "SocketcanBus" or not os.path.isdir("/sys/class/net"):
+        return False                  # not SocketCAN, or no sysfs to ask: the recv probe decides
     try:
         with open(f"/sys/class/net/{bus.channel}/flags") as f:
             return not int(f.read(), 16) & _IFF_UP
