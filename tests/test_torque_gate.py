@@ -179,6 +179,12 @@ def test_nonfinite_measured_counts_as_zero():
     assert not any(o.valid for o in outs)
 
 
+def test_nonfinite_measured_while_not_allowed_counts_as_zero():
+    g = TorqueGate(TorqueLimits(rate_up=3000.0, meas_samples=2))
+    g.step(DT, 0.0, NAN, False)
+    assert g.step(DT, 42.0, 5.0, True)[:2] == (15.0, MEAS)  # the samples are 0 and 5: bound 5 + 10
+
+
 def test_realtime_window():
     g = TorqueGate(TorqueLimits(max_rt_delta=25.0, max_torque_error=100.0))
     outs = run(g, [(DT, 42.0, 0.0, True)] * 27)
@@ -194,10 +200,47 @@ def test_realtime_window():
     assert (o.torque, o.limits) == (-5.0, RT)
 
 
+def test_realtime_window_restarts_every_window():
+    g = TorqueGate(TorqueLimits(max_rt_delta=10.0, max_torque_error=100.0))
+    outs = torques(run(g, [(DT, 42.0, 0.0, True)] * 51))
+    assert outs[:2] == [10.0, 10.0] and outs[24:27] == [10.0, 20.0, 20.0] and outs[49:] == [20.0, 30.0]
+    g = TorqueGate(TorqueLimits(max_rt_delta=25.0, max_torque_error=100.0, max_dt=1.0))
+    assert torques(run(g, [(0.25 - 1e-9, 42.0, 0.0, True), (DT, 42.0, 0.0, True)])) == [25.0, 35.0]
+
+
 def test_realtime_window_counts_time_not_ticks():
     g = TorqueGate(TorqueLimits(max_rt_delta=25.0, max_torque_error=100.0))
     outs = run(g, [(0.005, 42.0, 0.0, True)] * 52)
     assert torques(outs)[49:] == [25.0, 30.0, 35.0]       # restart at 50 * 5 ms
+
+
+def test_bounds_beside_zero():
+    lim = TorqueLimits(max_rt_delta=25.0, max_torque_error=100.0)
+    g = TorqueGate(lim)
+    prime(g, -20.0)                                        # the window started at -20: the bound is +25
+    assert torques(run(g, [(DT, 42.0, 0.0, True)] * 4)) == [0.0, 10.0, 20.0, 25.0]
+    g = TorqueGate(lim)
+    prime(g, 0.5)                                          # a small positive start counts in full
+    outs = run(g, [(DT, 42.0, 0.5, True)] * 3)
+    assert torques(outs) == [10.5, 20.5, 25.5] and outs[2].limits == RT
+    g = TorqueGate()
+    outs = run(g, [(DT, -42.0, 0.5, True)] * 2)             # a positive measured torque: bound at -E
+    assert torques(outs) == [-10.0, -10.0] and [o.limits for o in outs] == [UP, MEAS]
+
+
+def test_ties_name_the_rate_limit_first():
+    g = TorqueGate()
+    o = g.step(DT, -42.0, 0.0, True)                       # rate and measured both at -10
+    assert (o.torque, o.limits) == (-10.0, UP)
+    prime(g, 32.0)
+    assert g.step(DT, 50.0, 32.0, True)[:2] == (42.0, UP)   # rate and maximum both at 42
+    prime(g, -32.0)
+    assert g.step(DT, -50.0, -32.0, True)[:2] == (-42.0, UP)
+
+
+def test_gate_keeps_its_limits():
+    lim = TorqueLimits(max_torque=10.0)
+    assert TorqueGate(lim).limits is lim
 
 
 # ---------------------------------------------------------------- not allowed, faults, holds, bad input
@@ -281,6 +324,9 @@ def test_hold_keeps_previous_torque():
     prime(g, 30.0)
     o = g.step(DT, 30.0, 30.0, False, hold=True)          # not allowed: the hold yields to the ramp
     assert (o.torque, o.limits) == (10.0, RAMP)
+    prime(g, 20.0)
+    o = g.step(DT, NAN, 20.0, True, hold=True)
+    assert (o.torque, o.limits, o.valid) == (20.0, RAMP | HOLD, False)
 
 
 @pytest.mark.parametrize("request_", [NAN, INF, -INF])

@@ -139,7 +139,6 @@ class TorqueGate:
         self._ring = [0.0] * self._n
         self._ri = 0
         self._fault_left = 0      # ticks of the fault ramp still to go (0: no fault ramp)
-        self._fault_step = 0.0    # N m a tick, |T at the fault| / fault_ramp_ticks
 
     def step(self, dt: float, request: float, measured: float, allowed: bool,
              fault_ramp: bool = False, hold: bool = False) -> GateOutput:
@@ -165,7 +164,7 @@ class TorqueGate:
             bits |= _HOLD
         else:
             torque = request if req_ok else 0.0
-        if last > 0.0:
+        if last >= 0.0:
             hi = last + up
             hi_bit = _UP
             if last >= down:
@@ -174,7 +173,7 @@ class TorqueGate:
             else:
                 lo = (last - down) * self._ratio
                 lo_bit = _UP
-        elif last < 0.0:
+        else:
             lo = last - up
             lo_bit = _UP
             if last <= -down:
@@ -183,10 +182,6 @@ class TorqueGate:
             else:
                 hi = (last + down) * self._ratio
                 hi_bit = _UP
-        else:
-            hi = up
-            lo = -up
-            hi_bit = lo_bit = _UP
         m = self._max
         if hi > m:
             hi = m
@@ -232,7 +227,7 @@ class TorqueGate:
         down = self._down * (dt if dt < self._max_dt else self._max_dt) if dt_ok else 0.0
         if fault_ramp and self._fault_left == 0:
             self._fault_left = self._fault_ticks
-            self._fault_step = abs(last) / self._fault_ticks
+            self._fault_step = abs(last) / self._fault_ticks     # N m a tick
         if self._fault_left:
             self._fault_left -= 1
             step = down if down > self._fault_step else self._fault_step
