@@ -72,6 +72,9 @@ class LinkState(str, enum.Enum):
         return self.value
 
 
+UP, ERROR, DOWN = LinkState.UP, LinkState.ERROR, LinkState.DOWN   # plain globals: faster than LinkState.X
+
+
 class ErrorFrame(NamedTuple):
     """What a SocketCAN error frame says (linux/can/error.h)."""
 
@@ -189,7 +192,8 @@ class BusLink:
         self._on_transition = on_transition
         self._clock = clock
         self._sleep = sleep
-        self._state = LinkState.UP if bus is not None else LinkState.DOWN
+        self._state = UP if bus is not None else DOWN
+        self._down = bus is None          # the hot path's test
         self._loop: asyncio.AbstractEventLoop | None = None
         self._reading = False             # start() was called: keep a reader on the bus
         self._reader_fd = -1
@@ -216,7 +220,7 @@ class BusLink:
 
     @property
     def healthy(self) -> bool:
-        return self.state is LinkState.UP
+        return self.state is UP
 
     @property
     def sent(self) -> int:
@@ -235,7 +239,7 @@ class BusLink:
         """Read the bus on ``loop`` (or, if it is down, start reconnecting)."""
         self._loop = loop
         self._reading = True
-        if self._state is LinkState.DOWN:
+        if self._state is DOWN:
             self._spawn_reconnect()
         else:
             self._start_reader()
@@ -255,7 +259,7 @@ class BusLink:
     # --- sending --------------------------------------------------------------------------
     def send(self, msg: can.Message) -> bool:
         """Send without blocking the loop; False (never an exception) when it did not go out."""
-        if self._state is LinkState.DOWN:
+        if self._down:
             self.counters.suppressed += 1
             return False
         try:
@@ -289,7 +293,7 @@ class BusLink:
         link down.  The number of frames read."""
         handler = on_frame if on_frame is not None else self._on_frame
         n = 0
-        while self._state is not LinkState.DOWN:
+        while self._state is not DOWN:
             try:
                 msg = self.bus.recv(timeout=0.0)
             except (can.CanError, OSError) as exc:
@@ -404,10 +408,11 @@ class BusLink:
         if new is old:
             return
         self._state = new
+        self._down = new is DOWN
         self.counters.transitions += 1
         event = LinkEvent(self._clock(), old, new, reason)
         self.events.append(event)
-        (log.info if new is LinkState.UP else log.warning)("bus link %s -> %s: %s", old, new, reason)
+        (log.info if new is UP else log.warning)("bus link %s -> %s: %s", old, new, reason)
         if self._on_transition is not None:
             try:
                 self._on_transition(event)
@@ -416,18 +421,18 @@ class BusLink:
 
     def _reassess(self, reason: str) -> None:
         """Up or error from the error conditions (down is left only by a reconnect)."""
-        if self._state is LinkState.DOWN:
+        if self._state is DOWN:
             return
         unwell = self._bus_off or self._burst or self._send_fail_run >= self.params.send_error_limit
-        self._set_state(LinkState.ERROR if unwell else LinkState.UP, reason)
+        self._set_state(ERROR if unwell else UP, reason)
 
     def _go_down(self, reason: str) -> None:
-        if self._state is LinkState.DOWN:
+        if self._state is DOWN:
             return
         if self._clock() - self._up_since >= self.params.backoff_reset_after:
             self._attempt = 0
         self._stop_reader()
-        self._set_state(LinkState.DOWN, reason)
+        self._set_state(DOWN, reason)
         self._spawn_reconnect()
 
     def _spawn_reconnect(self) -> None:
@@ -444,7 +449,7 @@ class BusLink:
 
     async def _reconnect(self) -> None:
         p, c = self.params, self.counters
-        while not self._closed and self._state is LinkState.DOWN:
+        while not self._closed and self._state is DOWN:
             delay = p.backoff(self._attempt)
             self._attempt += 1
             await self._sleep(delay)
@@ -468,7 +473,7 @@ class BusLink:
             self._bus_off = self._burst = False
             self._send_fail_run = 0
             self._error_times.clear()
-            self._set_state(LinkState.UP, f"reconnected (attempt {c.reconnect_attempts}, "
+            self._set_state(UP, f"reconnected (attempt {c.reconnect_attempts}, "
                                           f"after {delay:g} s)")
             if self._reading:
                 self._start_reader()
