@@ -208,6 +208,18 @@ def test_realtime_window_restarts_every_window():
     assert torques(run(g, [(0.25 - 1e-9, 42.0, 0.0, True), (DT, 42.0, 0.0, True)])) == [25.0, 35.0]
 
 
+def test_realtime_window_restarts_during_a_ramp():
+    g = TorqueGate(TorqueLimits(rate_down=100.0, max_rt_delta=25.0, max_torque_error=100.0))
+    outs = run(g, [(DT, 42.0, 0.0, True)] * 24 + [(DT, 0.0, 0.0, False)] + [(DT, 42.0, 0.0, True)] * 2)
+    assert torques(outs)[23:] == [25.0, 24.0, 34.0, 42.0]   # restarted at 24 on the ramp tick
+
+
+def test_checker_window_of_exactly_rt_window():
+    lim = TorqueLimits(max_rt_delta=25.0, max_torque_error=100.0, max_dt=1.0)
+    ticks = [Tick(0.25 - 1e-9, 42.0, 0.0, True), Tick(DT, 42.0, 0.0, True)]
+    assert violations(lim, ticks, [25.0, 35.0]) == []
+
+
 def test_realtime_window_counts_time_not_ticks():
     g = TorqueGate(TorqueLimits(max_rt_delta=25.0, max_torque_error=100.0))
     outs = run(g, [(0.005, 42.0, 0.0, True)] * 52)
@@ -223,9 +235,15 @@ def test_bounds_beside_zero():
     prime(g, 0.5)                                          # a small positive start counts in full
     outs = run(g, [(DT, 42.0, 0.5, True)] * 3)
     assert torques(outs) == [10.5, 20.5, 25.5] and outs[2].limits == RT
-    g = TorqueGate()
+    g = TorqueGate(TorqueLimits(meas_samples=1))
     outs = run(g, [(DT, -42.0, 0.5, True)] * 2)             # a positive measured torque: bound at -E
     assert torques(outs) == [-10.0, -10.0] and [o.limits for o in outs] == [UP, MEAS]
+    g = TorqueGate(lim)
+    prime(g, 20.0)                                         # the window started at +20: the bound is -25
+    assert torques(run(g, [(DT, -42.0, 0.0, True)] * 4)) == [0.0, -10.0, -20.0, -25.0]
+    g = TorqueGate(lim)
+    prime(g, 0.5)
+    assert torques(run(g, [(DT, -42.0, 0.0, True)] * 3)) == [-9.75, -19.75, -25.0]
 
 
 def test_ties_name_the_rate_limit_first():
@@ -236,6 +254,8 @@ def test_ties_name_the_rate_limit_first():
     assert g.step(DT, 50.0, 32.0, True)[:2] == (42.0, UP)   # rate and maximum both at 42
     prime(g, -32.0)
     assert g.step(DT, -50.0, -32.0, True)[:2] == (-42.0, UP)
+    for sign in (1.0, -1.0):                               # rate, measured and real time all at 10
+        assert TorqueGate(TorqueLimits(max_rt_delta=10.0)).step(DT, sign * 42.0, 0.0, True)[:2] == (sign * 10.0, UP)
 
 
 def test_gate_keeps_its_limits():
