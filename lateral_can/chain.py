@@ -5,8 +5,16 @@
            --> path predictor (camera frames -> 100 Hz)  [cascade]
            --> TTC (path errors -> road-wheel angle)  [cascade]  5
            --> reference shaping (theta_r, theta_r', theta_r'')
+           --> lateral limits (ISO 11270 on the commanded path [cascade]; angle and rate [both])
            --> SAC (pinion angle -> pinion torque)    [angle, cascade]  4
-           --> torque clamp (the safety gate replaces it)
+           --> torque clamp to the EPS limit (the safety supervisor's gate follows)
+
+The lateral limiter acts on the shaped reference, not on the TTC's raw command: cut
+before the filter, the TTC does not see its command limited and winds up (bank-13-19
+then ends 14 m off the path; docs/safety_lateral.md).  When it cuts, the SAC gets the
+limited angle with its finite-difference rate and no feedforward acceleration.  In
+angle mode the request is an explicit steering-wheel angle, so only the angle and
+rate bounds apply (ISO 11270's acceleration and jerk are bounds on a commanded path).
 
 Controllers are chosen by name (`TTCS`, `SACS`); any TTC cascades with any SAC.
 The chain holds the controller's nominal models (`vehicle`, `eps`): every block is
@@ -15,7 +23,9 @@ built from them, so each model parameter has one place.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
+import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -33,6 +43,7 @@ from .estimation.smo import SlidingModeObserver, SmoParams, SmoResult
 from .models.eps import EpsParams
 from .models.vehicle import VehicleParams
 from .numeric import new_tuple
+from .safety.lateral_limits import LateralLimiter, LateralLimits
 
 # name -> (class, its parameter dataclass); constructors take (params, model[, ...])
 TTCS: dict[str, tuple[type, type]] = {
@@ -68,6 +79,7 @@ class ChainParams:
     smo: SmoParams = field(default_factory=SmoParams)
     reference: ReferenceParams = field(default_factory=ReferenceParams)
     path: PathPredictorParams = field(default_factory=PathPredictorParams)
+    lateral_limits: LateralLimits = field(default_factory=LateralLimits)
 
     def __post_init__(self) -> None:
         for layer, name, table, params in (("ttc", self.ttc, TTCS, self.ttc_params),
@@ -110,6 +122,7 @@ class ChainOutput(NamedTuple):
     obs: SmoResult
     ttc: TTCOutput | None
     sac: SACOutput | None
+    limits: int = 0         # safety.flags.Limit bits the lateral limiter applied
 
 
 class Chain:
@@ -123,13 +136,17 @@ class Chain:
         self.sac = sac_cls(params.sac_params or sac_params(), params.eps)
         self.reference = ReferenceFilter(params.reference)
         self.path = PathPredictor(params.path)
+        self.limiter = LateralLimiter(params.lateral_limits, params.vehicle)
+        self.angle_limiter = LateralLimiter(
+            dataclasses.replace(params.lateral_limits, max_lat_accel=math.inf, max_lat_jerk=math.inf), params.vehicle)
         self._ratio = params.vehicle.steering_ratio
         self._inv_m = 1.0 / params.vehicle.mass
         self._limit = params.eps.torque_limit
         self._mode = Mode.OFF
 
     def reset(self) -> None:
-        for block in (self.ekf, self.smo, self.ttc, self.sac, self.reference, self.path):
+        for block in (self.ekf, self.smo, self.ttc, self.sac, self.reference, self.path, self.limiter,
+                      self.angle_limiter):
             block.reset()
         self._mode = Mode.OFF
 
@@ -141,10 +158,14 @@ class Chain:
         ekf = self.ekf.step(dt, yaw_rate, lat_accel, speed, delta)
         obs = self.smo.step(dt, steer_angle, torque_applied)
         if mode != self._mode:
-            self.reference.reset(obs[0] if obs[3] else steer_angle)
+            start = obs[0] if obs[3] else steer_angle
+            self.reference.reset(start)
+            self.limiter.reset(start)
+            self.angle_limiter.reset(start)
             self._mode = mode
         if mode == _OFF:
-            return new_tuple(ChainOutput, (0.0, True, mode, NAN, NAN, ekf[0], ekf[4], NAN, obs[2], ekf, obs, None, None))
+            return new_tuple(ChainOutput, (0.0, True, mode, NAN, NAN, ekf[0], ekf[4], NAN, obs[2], ekf, obs, None, None,
+                                           0))
         if mode == _CASCADE:
             beta, bank = (ekf[0], ekf[3] * self._inv_m) if ekf[5] else (0.0, 0.0)
             path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, yaw_rate, beta)
@@ -156,12 +177,18 @@ class Chain:
             ttc, delta_des, valid, kappa_est = None, NAN, True, NAN
             target = angle_target
         ref = self.reference.step(dt, target)
+        limiter = self.limiter if mode == _CASCADE else self.angle_limiter
+        previous = limiter.theta
+        lim = limiter.step(dt, ref[0], speed, ekf[4] if ekf[5] else 0.0)
+        limits = lim[1]
+        if limits:
+            ref = (lim[0], (lim[0] - previous) / dt, 0.0)
         sac = self.sac.step(dt, new_tuple(SACInput, (ref[0], ref[1], ref[2], steer_angle, obs)), adapt)
         torque, sac_valid = sac[0], sac[1]
         limit = self._limit
         torque = (limit if torque > limit else (-limit if torque < -limit else torque)) if sac_valid else 0.0
         return new_tuple(ChainOutput, (torque, valid and sac_valid, mode, ref[0], delta_des, ekf[0], ekf[4], kappa_est,
-                                  obs[2], ekf, obs, ttc, sac))
+                                       obs[2], ekf, obs, ttc, sac, limits))
 
 
 # Hot path: enum members looked up once (about 0.2 us per lookup in CPython 3.11).

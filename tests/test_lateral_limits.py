@@ -322,6 +322,9 @@ def test_nominal_feedforward_of_every_cascade_scenario_is_never_cut(name):
     assert np.abs(a).max() <= 2.3 and jerk.max() <= 1.65
 
 
+UNLIMITED = LateralLimits(max_lat_accel=math.inf, max_lat_jerk=math.inf, max_angle=1e6, max_angle_rate=1e6)
+
+
 def closed_loop(name, limiter_at=None):
     """lateral_can.sim.run's loop (emulator + chain, no bus), recording the TTC's raw command.
 
@@ -329,7 +332,8 @@ def closed_loop(name, limiter_at=None):
     shaped reference) puts a LateralLimiter into the chain, to see what it does in the loop."""
     spec = load(name)
     sc, cfg = Scenario.from_spec(spec), SimConfig()
-    emu, chain = Emulator(spec, cfg.emulator, seed=0), Chain(cfg.chain)
+    # the chain's own limiter off: these runs measure the commands the limits would see
+    emu, chain = Emulator(spec, cfg.emulator, seed=0), Chain(replace(cfg.chain, lateral_limits=UNLIMITED))
     store = role_store(cfg.signal_map)
     reader = InputReader(store)
     speed = [0.0]

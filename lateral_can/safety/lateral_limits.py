@@ -122,6 +122,11 @@ class LateralLimiter:
         self._kappa = _NAN
         self._lat = _NAN
 
+    @property
+    def theta(self) -> float:
+        """The last output (the start of the next rate step)."""
+        return self._theta
+
     def step(self, dt: float, theta_des: float, speed: float, bank_angle: float) -> LimitedAngle:
         theta_prev = self._theta
         if not (dt > 0.0 and isfinite(dt + theta_des + speed + bank_angle)):
