@@ -87,6 +87,19 @@ class Engagement:
         return new_tuple(Transition, (state, self.mode, state == State.RAMP_DOWN and self._after_ramp == State.FAULT,
                                       reason))
 
+    def fault(self) -> Transition:
+        """A fault found after the chain ran (estimators, the chain's own output): the same
+        transition as a fault at the start of the tick."""
+        state = self.state
+        if state in (State.ACTIVE, State.RAMP_DOWN):
+            state = State.RAMP_DOWN
+            self._after_ramp = State.FAULT
+        else:
+            state = State.FAULT
+        changed = state != self.state
+        self.state, self.mode = state, Mode.OFF
+        return new_tuple(Transition, (state, Mode.OFF, state == State.RAMP_DOWN, "fault" if changed else None))
+
     def _engage(self, ready: bool, requested: Mode, mode_ready: bool, override: bool,
                 fallback: State) -> tuple[State, str]:
         if not ready or not mode_ready:
