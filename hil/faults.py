@@ -27,10 +27,12 @@ Kinds (params besides start, duration):
 - ``offset`` (role, bias): the role's value plus ``bias`` (SI: rad/s for yaw_rate).
 - ``eps_fault`` (state): EPS_STATE reads 3 (fault) or 4 (temporarily unavailable), and the
   EPS ignores torque requests (``ignores_requests``; BusCar does not pass them on).
-- ``flood`` (rate, duplicates): ``rate`` extra frames per s (default 10,000), evenly spaced;
-  a fraction ``duplicates`` reuse the IDs the car sends with random payloads (their
-  checksums fail, except by chance: 1 in 256), the rest unrelated standard IDs (none of
-  the DBC's) with a random DLC and payload.
+- ``flood`` (rate, duplicates, payload): ``rate`` extra frames per s (default 10,000),
+  evenly spaced; a fraction ``duplicates`` use the IDs the car sends, the rest unrelated
+  standard IDs (none of the DBC's) with a random DLC and payload.  ``payload = "copy"``
+  (default): a duplicate is a byte-for-byte copy of the car's last frame of that ID (a
+  gateway or a babbling node repeating traffic); ``"random"``: random payloads on the
+  car's IDs (a spoofing node: checksums fail, except by chance: 1 in 256).
 
 Value kinds (stuck, garbage, offset, eps_fault) and ``counter`` re-encode the frame through
 the codec's ``encode_signals`` with the frame's own counter (or the wrong one) and a fresh
@@ -41,6 +43,7 @@ counter, then checksum / dlc / format, then drop / late; ``silence`` last, on th
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from types import MappingProxyType
@@ -76,8 +79,9 @@ KINDS: Mapping[str, tuple[str, ...]] = MappingProxyType({
     "garbage": ("role",),
     "offset": ("role", "bias"),
     "eps_fault": ("state",),
-    "flood": ("rate", "duplicates"),
+    "flood": ("rate", "duplicates", "payload"),
 })
+FLOOD_PAYLOADS = ("copy", "random")
 DEFAULTS = MappingProxyType({"error_frames.rate": 100.0, "flood.rate": 10_000.0})
 COUNTER_MODES = ("repeat", "skip")
 EPS_FAULT_STATES = (3, 4)       # EPS_STATE: 3 fault, 4 temporarily unavailable
@@ -101,6 +105,7 @@ class Fault:
     rate: float | None = None       # error_frames, flood: frames/s (None: DEFAULTS)
     error_class: int = 0x008        # error_frames: linux/can/error.h class bits (0x008 protocol)
     duplicates: float = 0.5         # flood: fraction with the car's IDs
+    payload: str = "copy"           # flood: duplicates copy the car's last frame, or carry random bytes
     bias: float = 0.0               # offset: SI
     state: int = 3                  # eps_fault: the EPS_STATE reported
 
@@ -146,6 +151,8 @@ class Fault:
             raise ValueError(f"fault.error_class must be error class bits in 0x001..0x1ff, got {self.error_class!r}")
         if not (_real(self.duplicates) and 0.0 <= self.duplicates <= 1.0):
             raise ValueError(f"fault.duplicates must be a fraction in [0, 1], got {self.duplicates!r}")
+        if self.payload not in FLOOD_PAYLOADS:
+            raise ValueError(f"fault.payload must be one of {', '.join(FLOOD_PAYLOADS)}, got {self.payload!r}")
         if not (_real(self.bias) and math.isfinite(self.bias)):
             raise ValueError(f"fault.bias must be a finite number (SI), got {self.bias!r}")
         if not (_int(self.state) and self.state in EPS_FAULT_STATES):
@@ -289,6 +296,7 @@ class FaultInjector:
         self._pending: list[list[can.Message]] = [[] for _ in range(n)]   # late: frames not yet due
         self._next: list[int] = [0] * n                       # error_frames, flood: index of the next frame
         self._chunks: list[tuple | None] = [None] * n
+        self._last: dict[int, deque] = {}                     # flood copies: the car's last frames per ID
 
     def ignores_requests(self, t: float) -> bool:
         """True while an eps_fault is active at t: the EPS takes no torque request."""
@@ -306,6 +314,7 @@ class FaultInjector:
                 frame = self._frame(m, frame)
             if frame is not None:
                 out.append(frame)
+                self._last.setdefault(frame.arbitration_id, deque(maxlen=4)).append(frame)
         for i, f in enumerate(self.faults):
             if f.kind == "late" and self._pending[i]:
                 due = [fr for fr in self._pending[i] if fr.timestamp <= t + 1e-9]
@@ -417,6 +426,10 @@ class FaultInjector:
             dlcs = np.where(dup, self._car_dlc[car], dlc)
             chunk = self._chunks[i] = (ids.tolist(), dlcs.tolist(), [row.tobytes() for row in data])
         ids, dlcs, data = chunk
+        if f.payload == "copy":     # the latest frame of that ID sent by tk (whatever the call pattern)
+            last = next((fr for fr in reversed(self._last.get(ids[j], ())) if fr.timestamp <= tk + 1e-9), None)
+            if last is not None:
+                return _copy(last, timestamp=tk)
         n = dlcs[j]
         return can.Message(timestamp=tk, arbitration_id=ids[j], is_extended_id=False, dlc=n, data=data[j][:n],
                            check=False)

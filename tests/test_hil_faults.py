@@ -294,7 +294,7 @@ def test_eps_fault_reports_its_state_and_ignores_requests(state):
 # ---- load: flood
 
 def test_flood_rate_and_mix(clean):
-    frames = run([Fault("flood", start=0.0, duration=1.0)], t_end=1.0)
+    frames = run([Fault("flood", start=0.0, duration=1.0, payload="random")], t_end=1.0)
     clean_keys = {key(f) for f in clean}
     extra = [f for f in frames if key(f) not in clean_keys]
     assert abs(len(extra) - 10_000) <= 500                         # within 5 % over 1 s
@@ -311,8 +311,25 @@ def test_flood_rate_and_mix(clean):
     assert [r.reason for f, r, _ in res if f.arbitration_id not in car_ids] == ["unmapped"] * len(other)
 
 
-def test_flood_does_not_depend_on_the_call_pattern():
-    faults = [Fault("flood", start=0.1, duration=0.3, rate=5000.0)]
+def test_flood_copies_repeat_the_cars_last_frame_and_are_duplicates():
+    frames = sorted(run([Fault("flood", start=0.0, duration=1.0)], t_end=1.0), key=lambda f: f.timestamp)
+    car_ids = {m.frame_id for m in DB.messages if m.name in SMAP.input_messages}
+    last, copies = {}, 0
+    for f in frames:
+        if f.arbitration_id in car_ids and f.arbitration_id in last and bytes(f.data) == last[f.arbitration_id]:
+            copies += 1
+        last[f.arbitration_id] = bytes(f.data)
+    assert copies >= 4500                                            # half of 10,000, less the first of each ID
+    res = [(f, r.reason) for f, r, _ in decoded(frames) if f.arbitration_id in car_ids]
+    reasons = [reason for _, reason in res]
+    assert reasons.count("duplicate") == copies and reasons.count("counter") == 0
+    # random bytes only before the car's first frame of an ID (the slowest message is at 20 Hz)
+    assert max(f.timestamp for f, reason in res if reason == "checksum") < 0.05
+
+
+@pytest.mark.parametrize("payload", ["copy", "random"])
+def test_flood_does_not_depend_on_the_call_pattern(payload):
+    faults = [Fault("flood", start=0.1, duration=0.3, rate=5000.0, payload=payload)]
     a, b = run(faults, t_end=0.5), run(faults, t_end=0.5, step=0.01)
     assert sorted(map(key, a)) == sorted(map(key, b))
 
