@@ -20,7 +20,9 @@ Kinds (params besides start, duration):
 - ``extended`` / ``fd`` / ``remote`` (message): sent as an extended-ID frame / a CAN FD
   frame / a remote frame (RTR, no data, the message's DLC).
 - ``error_frames`` (rate, error_class): error frames at ``rate`` per s (SocketCAN style:
-  the class bits of linux/can/error.h in the ID, 8 zero bytes), besides the traffic.
+  the class bits of linux/can/error.h in the ID, 8 zero bytes), besides the traffic.  A
+  bus-off class (0x040) window ends with one CAN_ERR_RESTARTED (0x100) frame, as the
+  kernel sends when the controller restarts (``ip link set can0 type can restart-ms``).
 - ``stuck`` (role): the role's value frozen at its value in the first frame of the window.
 - ``garbage`` (role): uniform random values over the signal's full DBC range (like the
   Ford Fusion's yaw rate).
@@ -87,6 +89,7 @@ COUNTER_MODES = ("repeat", "skip")
 EPS_FAULT_STATES = (3, 4)       # EPS_STATE: 3 fault, 4 temporarily unavailable
 MAX_RATE = 100_000.0            # frames/s
 _CHUNK = 1024                   # flood frames drawn per numpy call
+_BUS_OFF, _RESTARTED = 0x040, 0x100     # linux/can/error.h CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 
 
 @dataclass(frozen=True)
@@ -295,6 +298,7 @@ class FaultInjector:
         self._frozen_counter: list[int | None] = [None] * n
         self._pending: list[list[can.Message]] = [[] for _ in range(n)]   # late: frames not yet due
         self._next: list[int] = [0] * n                       # error_frames, flood: index of the next frame
+        self._restarted: list[bool] = [False] * n             # error_frames (bus-off): the restart frame sent
         self._chunks: list[tuple | None] = [None] * n
         self._last: dict[int, deque] = {}                     # flood copies: the car's last frames per ID
 
@@ -411,6 +415,10 @@ class FaultInjector:
                 out.append(self._flood_frame(i, f, k, tk))
             k += 1
         self._next[i] = k
+        if f.kind == "error_frames" and f.error_class & _BUS_OFF and f.end <= t + 1e-9 and not self._restarted[i]:
+            out.append(can.Message(timestamp=f.end, arbitration_id=_RESTARTED, is_error_frame=True, dlc=8,
+                                   data=bytes(8), check=False))
+            self._restarted[i] = True
 
     def _flood_frame(self, i: int, f: Fault, k: int, tk: float) -> can.Message:
         j = k % _CHUNK

@@ -74,9 +74,11 @@ class StepResult(NamedTuple):
 
 class Emulator:
     def __init__(self, scenario: Mapping, params: EmulatorParams = EmulatorParams(), seed: int = 0,
-                 roles: Collection[str] | None = None) -> None:
+                 roles: Collection[str] | None = None, store: object | None = None) -> None:
         """`roles`: the sensor roles to produce (None: all); the others are not sampled, and
-        each produced sample is the one the full set gives (the same noise draw)."""
+        each produced sample is the one the full set gives (the same noise draw).  `store`: the
+        samples go into it (a role store: index, values, times; the latest value per role and
+        its time) instead of StepResult.samples (then empty)."""
         self.params = params
         self.scenario = scenario
         mode = scenario.get("mode", "cascade")
@@ -99,7 +101,7 @@ class Emulator:
         self._inv_m = 1.0 / vp.mass
         self._h = params.step
         self._driver = self._road.driver
-        self.sensors = Sensors(params.sensors, params.step, self._sources(), seed, roles)
+        self.sensors = Sensors(params.sensors, params.step, self._sources(), seed, roles, store)
         self.ecu._setup(self._h)
         # the 1 kHz loop's constants, unpacked once a call (the negations spare a step's work)
         h = self._h
@@ -117,7 +119,7 @@ class Emulator:
         body step."""
         body, gear, ecu, h = self.body, self.gear, self.ecu, self._h
         lf, half, inv_m = self.params.car.vehicle.lf, 0.5 * self.params.car.track_width, self._inv_m
-        driver, constant, angle, mode = self._driver, self._road.driver_constant, self._angle, self._mode
+        driver, constant, angle, road = self._driver, self._road.driver_constant, self._angle, self._road
 
         def front() -> float:
             v = self._r[0]
@@ -142,7 +144,7 @@ class Emulator:
             "path_quality": lambda: 3,
             "path_curvature": lambda: self._r[2],
             "path_curvature_rate": lambda: self._r[3],
-            "command_mode": lambda: mode,
+            "command_mode": lambda: road.command(self._k * h),
             "command_angle": (lambda: angle(self._k * h)[0] * _DEG) if angle is not None else (lambda: 0.0),
         }
 

@@ -26,11 +26,12 @@ from pathlib import Path
 from lateral_can.profiles import profile
 
 from .faults import parse_faults
+from .road import command_steps
 from .sensors import ROLES
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 KEYS = frozenset({"name", "description", "mode", "duration", "speed", "curvature", "bank_deg", "angle_deg",
-                  "driver_torque", "initial", "criteria", "faults"})
+                  "driver_torque", "initial", "criteria", "faults", "command"})
 PROFILE_KEYS = ("speed", "curvature", "bank_deg", "angle_deg", "driver_torque")
 INITIAL_KEYS = frozenset({"beta", "yaw_rate", "e_y", "e_psi", "theta", "rate"})
 METRICS = frozenset({"lat_err_max_m", "lat_err_rms_m", "lat_err_final_m", "steer_err_rms_deg", "steer_err_final_deg",
@@ -80,6 +81,10 @@ def validate(spec: Mapping) -> None:
                 profile(spec[key])
             except (ValueError, TypeError) as exc:
                 raise ValueError(f"scenario {name}: {key}: {exc}") from None
+    try:
+        command_steps(spec)
+    except ValueError as exc:
+        raise ValueError(f"scenario {name}: {exc}") from None
     if set(spec.get("initial", {})) - INITIAL_KEYS:
         raise ValueError(f"scenario {name}: initial may set only {sorted(INITIAL_KEYS)}")
     for metric, bound in dict(spec.get("criteria", {})).items():

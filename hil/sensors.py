@@ -154,10 +154,13 @@ class Sensors:
     The true values come from `sources` (role -> a function of no arguments reading the
     plant's current state), so sampling builds nothing per instant.  `roles` limits what
     is produced (None: every role of the groups); the noise draws of the others are still
-    taken, in order, so each produced sample is the one the full set gives, bit for bit."""
+    taken, in order, so each produced sample is the one the full set gives, bit for bit.
+    With a `store` (an object with `index` {role: i}, `values` and `times` lists, as
+    lateral_can's RoleStore) each sample is written there instead, the latest per role, and
+    only roles the store has are produced."""
 
     def __init__(self, params: SensorParams, h: float, sources: Mapping[str, Source], seed: int = 0,
-                 roles: Collection[str] | None = None) -> None:
+                 roles: Collection[str] | None = None, store: object | None = None) -> None:
         self.params = params
         self._h = h
         if roles is not None and set(roles) - set(ROLES):
@@ -173,6 +176,10 @@ class Sensors:
         due = [[role for period, phase, names in groups if k % period == phase for role in names]
                for k in range(cycle)]
         wanted = set(ROLES if roles is None else roles)
+        if store is not None:
+            wanted &= set(store.index)
+            self._values, self._times = store.values, store.times
+        self.sample = self._into_store if store is not None else self._into_list
         # steps that sample: those with a wanted role, and step 0 (the first call samples t = 0)
         visited = [k for k in range(cycle) if k == 0 or any(r in wanted for r in due[k])]
         self._table: list[tuple] = [()] * cycle
@@ -186,8 +193,8 @@ class Sensors:
                 if role not in wanted:
                     skip += draws
                     continue
-                entries.append((role, sources[role], c is None, skip, c.noise if c else 0.0, c.bias if c else 0.0,
-                                c.resolution if c else 0.0))
+                entries.append((store.index[role] if store is not None else role, sources[role], c is None, skip,
+                                c.noise if c else 0.0, c.bias if c else 0.0, c.resolution if c else 0.0))
                 skip = 0
             # the draws of this step's unwanted roles after the last wanted one, and of the steps
             # up to the next visited one, are discarded after this step's samples
@@ -204,38 +211,60 @@ class Sensors:
     def reset(self, seed: int = 0) -> None:
         self._rng = np.random.Generator(np.random.PCG64(seed))
         self._normal: list[float] = []
+        self._left = 0              # draws are taken from the end of the batch: _normal[_left - 1]
 
-    def _refill(self) -> list[float]:
-        """Standard normal draws, made in batches (one numpy call per _BATCH samples)."""
-        self._normal = self._rng.standard_normal(_BATCH).tolist()
-        return self._normal
+    def _refill(self, left: int) -> tuple[list[float], int]:
+        """Standard normal draws, made in batches (one numpy call per _BATCH samples): the batch
+        and the draws left in it once `-left` more are taken from it (refilled as often as needed)."""
+        while left < 0:
+            self._normal = self._rng.standard_normal(_BATCH).tolist()
+            left += _BATCH
+        return self._normal, left
 
-    def _skip(self, n: int) -> list[float]:
-        """Discard the next n draws (as n pops would); returns the current batch."""
-        normal = self._normal
-        while n > len(normal):
-            n -= len(normal)
-            normal = self._refill()
-        del normal[len(normal) - n:]
-        return normal
-
-    def sample(self, k: int, out: list[Sample], _round: float = _ROUND) -> None:
+    def _into_list(self, k: int, out: list[Sample], _round: float = _ROUND) -> None:
         """Append the samples due at visited step k (time k*h) to out."""
-        normal, t = self._normal, k * self._h
+        normal, left, t = self._normal, self._left, k * self._h
         slot = k % self._cycle
         for role, get, discrete, skip, noise, bias, q in self._table[slot]:
             if skip:
-                normal = self._skip(skip)
+                left -= skip
+                if left < 0:
+                    normal, left = self._refill(left)
             if discrete:
                 out.append((role, t, get()))
                 continue
             x = get() + bias
             if noise:
-                if not normal:
-                    normal = self._refill()
-                x += noise * normal.pop()
+                left -= 1
+                if left < 0:
+                    normal, left = self._refill(left)
+                x += noise * normal[left]
             if q:   # round half to even, as round(x / q), by the float adder (|x / q| < 2**51)
                 x = (x / q + _round - _round) * q
             out.append((role, t, x))
-        if self._discard[slot]:
-            self._skip(self._discard[slot])
+        self._left = left - self._discard[slot]
+
+    def _into_store(self, k: int, out: list[Sample], _round: float = _ROUND) -> None:
+        """Write the samples due at visited step k (time k*h) into the store (out stays empty)."""
+        normal, left, t, values, times = self._normal, self._left, k * self._h, self._values, self._times
+        slot = k % self._cycle
+        for i, get, discrete, skip, noise, bias, q in self._table[slot]:
+            if skip:
+                left -= skip
+                if left < 0:
+                    normal, left = self._refill(left)
+            if discrete:
+                values[i] = get()
+                times[i] = t
+                continue
+            x = get() + bias
+            if noise:
+                left -= 1
+                if left < 0:
+                    normal, left = self._refill(left)
+                x += noise * normal[left]
+            if q:
+                x = (x / q + _round - _round) * q
+            values[i] = x
+            times[i] = t
+        self._left = left - self._discard[slot]

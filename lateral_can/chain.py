@@ -123,6 +123,7 @@ class ChainOutput(NamedTuple):
     ttc: TTCOutput | None
     sac: SACOutput | None
     limits: int = 0         # safety.flags.Limit bits the lateral limiter applied
+    theta_ref: float = NAN  # rad, the shaped reference before the lateral limiter (theta_des after it)
 
 
 class Chain:
@@ -165,7 +166,7 @@ class Chain:
             self._mode = mode
         if mode == _OFF:
             return new_tuple(ChainOutput, (0.0, True, mode, NAN, NAN, ekf[0], ekf[4], NAN, obs[2], ekf, obs, None, None,
-                                           0))
+                                           0, NAN))
         if mode == _CASCADE:
             beta, bank = (ekf[0], ekf[3] * self._inv_m) if ekf[5] else (0.0, 0.0)
             path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, yaw_rate, beta)
@@ -179,7 +180,8 @@ class Chain:
         ref = self.reference.step(dt, target)
         limiter = self.limiter if mode == _CASCADE else self.angle_limiter
         previous = limiter.theta
-        lim = limiter.step(dt, ref[0], speed, ekf[4] if ekf[5] else 0.0)
+        theta_ref = ref[0]
+        lim = limiter.step(dt, theta_ref, speed, ekf[4] if ekf[5] else 0.0)
         limits = lim[1]
         if limits:
             ref = (lim[0], (lim[0] - previous) / dt, 0.0)
@@ -188,7 +190,7 @@ class Chain:
         limit = self._limit
         torque = (limit if torque > limit else (-limit if torque < -limit else torque)) if sac_valid else 0.0
         return new_tuple(ChainOutput, (torque, valid and sac_valid, mode, ref[0], delta_des, ekf[0], ekf[4], kappa_est,
-                                       obs[2], ekf, obs, ttc, sac, limits))
+                                       obs[2], ekf, obs, ttc, sac, limits, theta_ref))
 
 
 # Hot path: enum members looked up once (about 0.2 us per lookup in CPython 3.11).

@@ -145,7 +145,7 @@ def sim(scenario, ttc, sac, config_path, overrides, seed, json_path, plot_path, 
     spec = _scenario(scenario)
     config = _config(config_path, overrides, ttc, sac)
     _header(spec, config, "in-process")
-    result = run(spec, SimConfig(chain=config.chain, dt=config.controller.period, seed=seed))
+    result = run(spec, SimConfig(chain=config.chain, safety=config.safety, dt=config.controller.period, seed=seed))
     _report(result, config, json_path, plot_path, {"seed": seed, "transport": "none"})
 
 

@@ -3,10 +3,13 @@
 Sections and what they build:
 
     [bus]         lateral_can.can.bus.BusParams (python-can interface, channel, bitrate, ...)
+    [link]        lateral_can.can.link.LinkParams (bus errors: error-frame bursts, reconnect backoff)
     [dbc]         DbcConfig: the signal map and, optionally, the DBC it names
     [controller]  ControllerConfig: TTC and SAC by name, tick rate, timer
     [vehicle] [eps] [ekf] [smo] [reference] ...   the ChainParams field of that name
     [ttc] [sac]   the parameter class of the chosen controller (chain.TTCS / chain.SACS)
+    [supervisor] [torque_gate] [override] [plausibility] [estimator_health]
+                  the safety layer: the SafetyParams field of that name
 
 Every key maps onto a frozen dataclass field by name.  A value is checked against the
 field's type (an int is accepted for a float; a TOML array for a tuple), then the
@@ -35,8 +38,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from .can.bus import BusParams
+from .can.bus import BusParams, LinkParams
 from .chain import SACS, TTCS, Chain, ChainParams
+from .safety.supervisor import SafetyParams
 from .scheduler import TIMERS
 
 ENV_PREFIX = "LATERAL_CAN_"
@@ -77,18 +81,24 @@ class ControllerConfig:
 @dataclass(frozen=True)
 class ServiceConfig:
     bus: BusParams = field(default_factory=BusParams)
+    link: LinkParams = field(default_factory=LinkParams)
     dbc: DbcConfig = field(default_factory=DbcConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     chain: ChainParams = field(default_factory=ChainParams)
+    safety: SafetyParams = field(default_factory=SafetyParams)
 
 
-_SHELL_SECTIONS: dict[str, type] = {"bus": BusParams, "dbc": DbcConfig, "controller": ControllerConfig}
+_SHELL_SECTIONS: dict[str, type] = {"bus": BusParams, "link": LinkParams, "dbc": DbcConfig,
+                                    "controller": ControllerConfig}
 # ChainParams fields that are parameter dataclasses: each is a section of the same name
 _CHAIN_SECTIONS: dict[str, type] = {
     f.name: hint for f in dataclasses.fields(ChainParams)
     if dataclasses.is_dataclass(hint := typing.get_type_hints(ChainParams)[f.name])
 }
-SECTIONS: tuple[str, ...] = (*_SHELL_SECTIONS, *_CHAIN_SECTIONS, "ttc", "sac")
+# SafetyParams fields: each is a section of the same name
+_SAFETY_SECTIONS: dict[str, type] = {f.name: typing.get_type_hints(SafetyParams)[f.name]
+                                     for f in dataclasses.fields(SafetyParams)}
+SECTIONS: tuple[str, ...] = (*_SHELL_SECTIONS, *_CHAIN_SECTIONS, "ttc", "sac", *_SAFETY_SECTIONS)
 _DBC_PATH_KEYS = ("map", "path")
 
 # section -> key -> (value, where it came from)
@@ -252,7 +262,8 @@ def build_config(layers: _Layers) -> ServiceConfig:
     ttc = _build("ttc", TTCS[controller.ttc][1], layers.get("ttc", {}), f" for controller.ttc = {controller.ttc!r}")
     sac = _build("sac", SACS[controller.sac][1], layers.get("sac", {}), f" for controller.sac = {controller.sac!r}")
     chain = ChainParams(ttc=controller.ttc, sac=controller.sac, ttc_params=ttc, sac_params=sac, **sections)
-    return ServiceConfig(controller=controller, chain=chain, **shell)
+    safety = SafetyParams(**{name: _build(name, cls, layers.get(name, {})) for name, cls in _SAFETY_SECTIONS.items()})
+    return ServiceConfig(controller=controller, chain=chain, safety=safety, **shell)
 
 
 def check_chain(config: ServiceConfig) -> None:
@@ -305,10 +316,11 @@ def default_config(ttc: str | None = None, sac: str | None = None) -> ServiceCon
 def config_sections(config: ServiceConfig) -> dict[str, Any]:
     """section name -> the dataclass instance it configures."""
     chain = config.chain
-    out: dict[str, Any] = {"bus": config.bus, "dbc": config.dbc, "controller": config.controller}
+    out: dict[str, Any] = {"bus": config.bus, "link": config.link, "dbc": config.dbc, "controller": config.controller}
     out.update({name: getattr(chain, name) for name in _CHAIN_SECTIONS})
     out["ttc"] = chain.ttc_params or TTCS[chain.ttc][1]()
     out["sac"] = chain.sac_params or SACS[chain.sac][1]()
+    out.update({name: getattr(config.safety, name) for name in _SAFETY_SECTIONS})
     return out
 
 

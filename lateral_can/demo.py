@@ -18,6 +18,7 @@ from hil.bus_car import BusCar
 from hil.plant import EmulatorParams
 
 from .config import ServiceConfig
+from .controller import TickResult
 from .scenarios import Scenario
 from .scheduler import ManualClock, make_timer
 from .service import Service
@@ -33,18 +34,22 @@ def _virtual_pair() -> tuple[can.BusABC, can.BusABC]:
 
 async def run_demo(spec: Mapping, config: ServiceConfig, fast: bool = False, seed: int = 0,
                    emulator: EmulatorParams = EmulatorParams(),
-                   progress: Callable[[int], None] | None = None) -> SimResult:
-    """Run one scenario over the virtual bus; `progress(1)` is called once per service tick."""
+                   progress: Callable[[int], None] | None = None,
+                   observe: Callable[[float, TickResult], None] | None = None) -> SimResult:
+    """Run one scenario over the virtual bus; `progress(1)` is called once per service tick,
+    `observe(t, result)` with each tick's controller result (t from the run's start)."""
     scenario = Scenario.from_spec(spec)
     car_bus, service_bus = _virtual_pair()
     car = BusCar(spec, car_bus, emulator, seed)
     rec = Recorder()
     t_start = []
 
-    def record(tick, inp, out) -> None:
+    def record(tick, r) -> None:
         if not t_start:
             t_start.append(tick.wakeup)
-        rec.add(tick.wakeup - t_start[0], car.emu.truth(), out, 0.0)
+        rec.add(tick.wakeup - t_start[0], car.emu.truth(), r.out, 0.0, r.safety.torque)
+        if observe is not None:
+            observe(tick.wakeup - t_start[0], r)
         if progress is not None:
             progress(1)
 

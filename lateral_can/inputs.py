@@ -15,8 +15,9 @@ from .can.codec import RoleStore
 from .chain import ChainInput, Mode
 from .numeric import new_tuple
 
-# What each mode needs fresh (roles as in the signal map).
+# What each mode needs fresh (roles as in the signal map); the EPS roles too where the map has them.
 ESTIMATION_ROLES = ("yaw_rate", "lat_accel", "speed", "steer_angle")
+EPS_ROLES = ("eps_torque", "driver_torque", "eps_state")
 ANGLE_ROLES = ESTIMATION_ROLES + ("command_mode", "command_angle")
 CASCADE_ROLES = ESTIMATION_ROLES + ("command_mode", "path_lat_error", "path_heading_error", "path_curvature")
 _VALUES = ("yaw_rate", "lat_accel", "speed", "steer_angle", "path_lat_error", "path_heading_error",
@@ -28,9 +29,10 @@ _NAN = math.nan
 class TickInput(NamedTuple):
     chain: ChainInput            # mode: the requested one if its inputs are fresh, else OFF
     requested: Mode              # what the command asks for (OFF while the command is stale)
+    command_fresh: bool          # the command is fresh and a known mode
     missing: tuple[str, ...]     # roles stale, absent or non-finite for the requested mode
     estimation_ready: bool       # the estimation roles are fresh and finite
-    driver_torque: float         # N m, NaN when not reported or stale
+    driver_torque: float         # N m; 0 when the map has no driver torque, NaN when stale
     eps_torque: float            # N m measured at the pinion, NaN when not reported or stale
     eps_state: float             # the EPS_STATE code, NaN when not reported or stale
     since_frame: float           # s since the newest value of any role (inf before the first)
@@ -42,12 +44,17 @@ class InputReader:
     def __init__(self, store: RoleStore) -> None:
         self.store = store
         self._idx = tuple(store.index.get(role, -1) for role in _VALUES)
+        eps = tuple(role for role in EPS_ROLES if role in store.index)
         self._need = {mode: tuple((role, store.index.get(role, -1)) for role in roles)
-                      for mode, roles in ((Mode.OFF, ESTIMATION_ROLES), (Mode.ANGLE, ANGLE_ROLES),
-                                          (Mode.CASCADE, CASCADE_ROLES))}
+                      for mode, roles in ((Mode.OFF, ESTIMATION_ROLES), (Mode.ANGLE, ANGLE_ROLES + eps),
+                                          (Mode.CASCADE, CASCADE_ROLES + eps))}
         self._command = store.index.get("command_mode", -1)
         self._optional = tuple(store.index.get(role, -1) for role in ("driver_torque", "eps_torque", "eps_state"))
         self._path = store.index.get("path_lat_error", -1)
+
+    def needed(self, mode: Mode) -> tuple[str, ...]:
+        """The roles `mode` needs fresh."""
+        return tuple(role for role, _ in self._need[mode])
 
     def _missing(self, mode: Mode, t: float) -> tuple[str, ...]:
         values, times, timeouts = self.store.values, self.store.times, self.store.timeouts
@@ -71,6 +78,8 @@ class InputReader:
         missing = self._missing(requested, t)
         estimation_ready = not missing if requested == Mode.OFF else not self._missing(Mode.OFF, t)
         driver, eps, eps_state = (self._fresh(i, t) for i in self._optional)
+        if self._optional[0] < 0:        # a car that does not report it: no override detection
+            driver = 0.0
         applied = eps if math.isfinite(eps) else last_request
         i = self._path
         path_age = t - times[i] if i >= 0 else math.inf
@@ -79,5 +88,5 @@ class InputReader:
             e_y if e_y == e_y else 0.0, e_psi if e_psi == e_psi else 0.0, kappa if kappa == kappa else 0.0,
             kappa_rate if kappa_rate == kappa_rate else 0.0, requested if not missing else Mode.OFF,
             angle if angle == angle else 0.0, path_age))
-        return new_tuple(TickInput, (chain, requested, missing, estimation_ready, driver, eps, eps_state,
+        return new_tuple(TickInput, (chain, requested, code in _MODES, missing, estimation_ready, driver, eps, eps_state,
                                      t - max(times)))

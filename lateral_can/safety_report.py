@@ -14,13 +14,16 @@ import logging
 from collections import Counter
 from typing import NamedTuple
 
+import math
+
+from .controller import TickResult
 from .safety.engagement import State
 from .safety.flags import Fault, Limit
-from .safety.supervisor import SafetyOutput
 
 log = logging.getLogger("lateral_can.safety")
 
 _LIMITS = tuple(b for b in Limit if b)
+_ANGLE_LIMITS = Limit.LAT_ACCEL | Limit.LAT_JERK | Limit.ANGLE | Limit.ANGLE_RATE
 _FAULTS = tuple(b for b in Fault if b)
 
 
@@ -53,8 +56,9 @@ class SafetyReport:
         self._rejected_seen = 0
         self._override = False
 
-    def record(self, t: float, s: SafetyOutput, late: bool) -> None:
-        """One tick's safety output; `late`: the tick was beyond the overrun bound."""
+    def record(self, t: float, r: TickResult, late: bool) -> None:
+        """One tick's result; `late`: the tick was beyond the overrun bound."""
+        s = r.safety
         limits, faults = s.limits, s.faults
         if s.reason is not None:
             self.transitions[s.state.name] += 1
@@ -75,9 +79,13 @@ class SafetyReport:
                 if limits & b & ~self._limits and t >= self._next_line.get(b, -1.0):
                     new |= b
                     self._next_line[b] = t + self.quiet
-            if new:
-                self.log.info("t=%.2f limit %s: request %.2f N m, sent %.2f N m", t, names(new, Limit), s.request,
-                              s.torque)
+            if new & _ANGLE_LIMITS:
+                self.log.info("t=%.2f limit %s: steering-wheel angle %.2f deg limited to %.2f deg", t,
+                              names(new & _ANGLE_LIMITS, Limit), math.degrees(r.out.theta_ref),
+                              math.degrees(r.out.theta_des))
+            if new & ~(_ANGLE_LIMITS | Limit.RAMP_DOWN):      # a ramp-down has its state line
+                self.log.info("t=%.2f limit %s: torque request %.2f N m, sent %.2f N m", t,
+                              names(new & ~(_ANGLE_LIMITS | Limit.RAMP_DOWN), Limit), s.request, s.torque)
             for b in _LIMITS:
                 if limits & b:
                     self.limit_ticks[b.name] += 1

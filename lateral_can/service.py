@@ -1,14 +1,18 @@
-"""The 100 Hz service: decoded roles -> chain -> torque request frame, on absolute deadlines.
+"""The 100 Hz service: decoded roles -> supervisor and chain -> torque request frame, on absolute deadlines.
 
-Each tick: snapshot the inputs (inputs.InputReader), step the chain, clamp (the safety
-gate of issue #4 replaces the plain clamp), encode the torque request with its counter
-and checksum, send; every `status_every` ticks the status frame too.  Work time and
-lateness of every tick go into TickStats, summarised in the log every `summary_every`
-seconds and on exit.  Leaving the loop sends one inactive zero-torque request.
+Each tick: one controller.Controller step (inputs, the safety supervisor's faults and
+engagement, the chain, the torque gate), encode the torque request with its counter
+and checksum, send; every `status_every` ticks the LATERAL_STATUS and LATERAL_SAFETY
+frames too.  Work time and lateness of every tick go into TickStats, the safety
+layer's limits, faults and state changes into SafetyReport; both are summarised in
+the log every `summary_every` seconds and on exit.  Leaving the loop sends one
+inactive zero-torque request.
 
-Reception: through can.Notifier on the running loop (socketcan: the loop's reader, no
-thread), or, for step-locked runs on a ManualClock (demo --fast, tests), by draining
-the bus at each tick (`poll=True`), so the order of events depends on virtual time only.
+Reception: through the BusLink's own reader on the running loop (socketcan: the loop's
+reader, no thread), or, for step-locked runs on a ManualClock (demo --fast, tests), by
+draining the bus at each tick (`poll=True`), so the order of events depends on virtual
+time only.  The link survives bus errors (lateral_can.can.link): while it is not up
+nothing is sent, the supervisor faults (Fault.BUS_ERROR), and it reconnects with backoff.
 """
 
 from __future__ import annotations
@@ -22,19 +26,27 @@ from typing import Callable
 
 import can
 
-from .can.bus import BusLink, open_bus
+from .can.bus import BusLink, bus_opener
 from .can.codec import Codec
 from .can.signal_map import load_interface
-from .chain import Chain, ChainOutput, Mode
+from .chain import Mode
 from .config import ServiceConfig
-from .inputs import InputReader, TickInput
+from .controller import Controller, TickResult
+from .safety.engagement import State
+from .safety_report import SafetyReport
 from .scheduler import PeriodicScheduler, Tick, Timer, make_timer
 from .tick_stats import TickStats
 
 log = logging.getLogger("lateral_can.service")
 
 DEFAULT_MAP = Path(__file__).resolve().parents[1] / "dbc" / "lateral_can.map.toml"
-STATE_CODES = {Mode.OFF: 1, Mode.ANGLE: 2, Mode.CASCADE: 2}   # LATERAL_STATUS.STATE: 1 ready, 2 active
+# LATERAL_STATUS.STATE (dbc/lateral_can.dbc)
+STATE_CODES = {State.OFF: 0, State.READY: 1, State.RAMP_DOWN: 4, State.FAULT: 5}
+ACTIVE_CODES = {Mode.ANGLE: 2, Mode.CASCADE: 3}
+
+
+def state_code(state: State, mode: Mode) -> int:
+    return ACTIVE_CODES[mode] if state == State.ACTIVE else STATE_CODES[state]
 
 
 def map_path(config: ServiceConfig) -> Path:
@@ -44,56 +56,66 @@ def map_path(config: ServiceConfig) -> Path:
 class Service:
     def __init__(self, config: ServiceConfig, bus: can.BusABC | None = None, timer: Timer | None = None,
                  poll: bool = False, status_every: int = 5, summary_every: float = 5.0,
-                 on_tick: Callable[[Tick, TickInput, ChainOutput], None] | None = None) -> None:
+                 on_tick: Callable[[Tick, TickResult], None] | None = None) -> None:
         self.config = config
         db, smap = load_interface(map_path(config))
         self.codec = Codec(db, smap)
-        self.chain = Chain(config.chain)
-        self.reader = InputReader(self.codec.store)
+        self.controller = Controller(self.codec.store, config.chain, config.safety,
+                                     {name: role.message for name, role in smap.roles.items()})
+        self.chain = self.controller.chain
         self.timer = timer if timer is not None else make_timer(config.controller.timer)
-        self.bus = bus if bus is not None else open_bus(config.bus, self.codec.can_filters)
-        self.link = BusLink(self.bus, self._on_frame)
+        opener = bus_opener(config.bus, self.codec.can_filters) if bus is None else None
+        self.link = BusLink(bus if bus is not None else opener(), self._on_frame, opener=opener,
+                            params=config.link, clock=self.timer.time)
         self.poll = poll
         self.stats = TickStats()
+        self.report = SafetyReport()
+        self._overrun = config.safety.supervisor.overrun_bound
         self.period = config.controller.period
         self.status_every = status_every
         self.summary_every = summary_every
         self.on_tick = on_tick
-        self.last: ChainOutput | None = None
-        self.last_input: TickInput | None = None
-        self._request = 0.0
+        self.last: TickResult | None = None
         self._last_index = -1
 
     def _on_frame(self, msg: can.Message) -> None:
         self.codec.decode(msg, self.timer.time())
 
     def _drain(self, t: float) -> None:
-        recv, decode = self.bus.recv, self.codec.decode
-        while (msg := recv(timeout=0.0)) is not None:
-            decode(msg, t)
+        decode = self.codec.decode
+        self.link.drain(lambda msg: decode(msg, t))
 
-    def tick(self, tick: Tick) -> ChainOutput:
-        """One tick at the scheduler's wake-up: inputs, chain, request (and status) frames."""
+    def tick(self, tick: Tick) -> TickResult:
+        """One tick at the scheduler's wake-up: controller step, request (and status) frames."""
         t = tick.wakeup
         if self.poll:
             self._drain(t)
         dt = (tick.index - self._last_index) * self.period if self._last_index >= 0 else self.period
         self._last_index = tick.index
-        inp = self.reader.read(t, self._request)
-        out = self.chain.step(dt, inp.chain)
-        active = out.mode != Mode.OFF and out.valid
-        self._request = out.torque if active else 0.0
-        encoded = self.codec.encode_torque(self._request, active, t)
+        codec = self.codec
+        r = self.controller.step(t, dt, tick.lateness, self.link.healthy, codec.faulted_messages())
+        s = r.safety
+        encoded = codec.encode_torque(s.torque, s.active, t)
         if encoded is not None:
             self.link.send(encoded.frame)
-        if tick.index % self.status_every == 0 and self.codec.has_status_output:
-            status = self.codec.encode_status(STATE_CODES[out.mode] if active else 1, 0, out.bank_angle,
-                                              out.beta, out.kappa_est if math.isfinite(out.kappa_est) else 0.0, t)
+        self.report.record(t, r, tick.lateness > self._overrun)
+        if tick.index % self.status_every == 0:
+            self._send_status(r, t)
+        self.last = r
+        return r
+
+    def _send_status(self, r: TickResult, t: float) -> None:
+        codec, out, s = self.codec, r.out, r.safety
+        if codec.has_status_output:
+            status = codec.encode_status(state_code(s.state, out.mode), s.faults, out.bank_angle, out.beta,
+                                         out.kappa_est if math.isfinite(out.kappa_est) else 0.0, t)
             if status is not None:
                 self.link.send(status.frame)
-        self.last = out
-        self.last_input = inp
-        return out
+        if codec.has_safety_output:
+            i = self.report.interval(codec.rejected_total())
+            frame = codec.encode_safety(i.limits, i.override, i.rejected_frames, i.late_ticks, t)
+            if frame is not None:
+                self.link.send(frame.frame)
 
     async def run(self, duration: float | None = None, stop: asyncio.Event | None = None) -> None:
         """Tick until `duration` seconds have passed (on the timer's clock) or `stop` is set."""
@@ -112,17 +134,17 @@ class Service:
                 out = self.tick(tick)
                 self.stats.record(tick.lateness, time.perf_counter() - t_work, tick.missed)
                 if self.on_tick is not None:          # observers (demo's recorder) outside the timed work
-                    self.on_tick(tick, self.last_input, out)
+                    self.on_tick(tick, out)
                 if next_summary is None:
                     next_summary = tick.wakeup + self.summary_every
                 elif tick.wakeup >= next_summary:
                     next_summary += self.summary_every
-                    log.info("ticks: %s", self.stats.interval().format())
+                    log.info("ticks: %s; %s", self.stats.interval().format(), self.report.format())
         finally:
             off = self.codec.encode_torque(0.0, False, self.timer.time())
             if off is not None:
                 self.link.send(off.frame)
-            log.info("total: %s", self.stats.total().format())
+            log.info("total: %s; %s", self.stats.total().format(), self.report.format())
 
     def close(self) -> None:
         self.link.stop()

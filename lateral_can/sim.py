@@ -1,18 +1,20 @@
-"""In-process closed loop: the chain against the plant emulator, without a bus.
+"""In-process closed loop: the controller against the plant emulator, without a bus.
 
 The same plant, sensors and scenarios as the bus demo (hil/: 1 kHz plant with
 stiction, backlash, EPS lag and delay; sensors at their real rates, quantised to the
-DBC's resolution), and the same path from decoded roles to the chain
-(inputs.InputReader).  Only the transport differs: samples go straight into the role
+DBC's resolution), and the same tick as the service (controller.Controller: inputs,
+the safety supervisor, the chain, the torque gate).  Only the transport differs: samples go straight into the role
 store instead of through CAN frames.  Seeded, so a run is deterministic.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from operator import itemgetter
 from pathlib import Path
 from typing import NamedTuple
 
@@ -23,8 +25,9 @@ from hil.sensors import Truth
 
 from .can.codec import RoleStore
 from .can.signal_map import load_interface
-from .chain import Chain, ChainParams, Mode
-from .inputs import InputReader
+from .chain import ChainParams
+from .controller import Controller
+from .safety.supervisor import SafetyParams
 from .scenarios import Scenario
 
 DEG = 180.0 / math.pi
@@ -40,6 +43,7 @@ READ_ROLES = ("yaw_rate", "lat_accel", "speed", "steer_angle", "eps_torque", "dr
 @dataclass(frozen=True)
 class SimConfig:
     chain: ChainParams = field(default_factory=ChainParams)
+    safety: SafetyParams = field(default_factory=SafetyParams)
     emulator: EmulatorParams = field(default_factory=EmulatorParams)
     dt: float = 0.01            # controller period, s
     seed: int = 0
@@ -63,32 +67,37 @@ def role_store(signal_map: Path = DEFAULT_MAP) -> RoleStore:
     return RoleStore({name: role.timeout for name, role in smap.roles.items()})
 
 
-_T = {name: i for i, name in enumerate(Truth._fields)}
+_ROW = struct.Struct(f"{len(_TRACE)}d")
+_TRUTH = itemgetter(*(Truth._fields.index(name) for name in (
+    "v", "kappa", "bank", "e_y", "e_psi", "beta", "yaw_rate", "theta", "torque", "aligning", "driver_torque")))
 
 
 class Recorder:
     """The trace of a closed-loop run, one row per tick: plant truth beside the chain's output.
 
-    A row keeps the Truth and the chain's figures as they are; trace() makes the columns."""
+    Rows are packed as doubles as they come (no Python float per value kept); trace() views
+    them as columns."""
 
     def __init__(self) -> None:
-        self.rows: list[tuple] = []
+        self._packed = bytearray()
         self.work: list[float] = []
 
-    def add(self, t: float, x: Truth, out, work: float) -> None:
-        self.rows.append((t, x, out.theta_des, out.torque, out.beta, out.bank_angle, out.kappa_est,
-                          out.disturbance, out.valid, out.mode))
+    def add(self, t: float, x: Truth, out, work: float, sent: float | None = None) -> None:
+        """`out`: the chain's output; `sent`: the torque sent (the safety gate's), if not out.torque."""
+        v, kappa, bank, e_y, e_psi, beta, yaw_rate, theta, torque, aligning, driver = _TRUTH(x)
+        self._packed += _ROW.pack(t, v, kappa, bank, e_y, e_psi, beta, yaw_rate, theta, out.theta_des,
+                                  out.torque if sent is None else sent,
+                                  torque, out.beta, out.bank_angle, out.kappa_est, out.disturbance, aligning + driver,
+                                  out.valid, out.mode)
         self.work.append(work)
 
+    @property
+    def rows(self) -> list[tuple[float, ...]]:
+        """The rows so far, each in the order of the trace's columns."""
+        return list(_ROW.iter_unpack(self._packed))
+
     def trace(self) -> dict[str, np.ndarray]:
-        rows = self.rows
-        x = np.asarray([r[1] for r in rows], dtype=float).reshape(-1, len(Truth._fields)).T
-        out = np.asarray([r[2:] for r in rows], dtype=float).reshape(-1, 8).T
-        theta_des, torque, beta, bank, kappa, dist, valid, mode = out
-        columns = (np.asarray([r[0] for r in rows], dtype=float), x[_T["v"]], x[_T["kappa"]], x[_T["bank"]],
-                   x[_T["e_y"]], x[_T["e_psi"]], x[_T["beta"]], x[_T["yaw_rate"]], x[_T["theta"]], theta_des,
-                   torque, x[_T["torque"]], beta, bank, kappa, dist, x[_T["aligning"]] + x[_T["driver_torque"]],
-                   valid, mode)
+        columns = np.frombuffer(self._packed, dtype=float).reshape(-1, len(_TRACE)).T.copy()
         return dict(zip(_TRACE, columns))
 
     def result(self, scenario: Scenario, dt: float, extra: Mapping[str, float] | None = None) -> SimResult:
@@ -102,29 +111,21 @@ class Recorder:
 def run(spec: Mapping, config: SimConfig = SimConfig()) -> SimResult:
     """Run one scenario (a spec as hil.scenario.load returns it)."""
     scenario = Scenario.from_spec(spec)
-    emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles)
-    chain = Chain(config.chain)
     store = role_store(config.signal_map)
-    reader = InputReader(store)
-    index, values, times = store.index, store.values, store.times
+    emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles, store=store)
+    _, smap = load_interface(config.signal_map)
+    controller = Controller(store, config.chain, config.safety, {n: r.message for n, r in smap.roles.items()})
     rec = Recorder()
-    dt, step, read, chain_step, add, clock, off = config.dt, emu.step, reader.read, chain.step, rec.add, \
-        time.perf_counter, Mode.OFF
+    dt, step, tick, add, clock = config.dt, emu.step, controller.step, rec.add, time.perf_counter
     torque, active, sent_at = 0.0, False, -math.inf
     for k in range(int(round(scenario.duration / dt))):
         t = k * dt
-        samples, truth = step(t, torque, active, sent_at)
-        for role, ts, value in samples:
-            i = index.get(role)
-            if i is not None:
-                values[i] = value
-                times[i] = ts
+        truth = step(t, torque, active, sent_at)[1]     # the samples went into the store
         t0 = clock()
-        out = chain_step(dt, read(t, torque).chain)
+        _, out, safety = tick(t, dt)
         work = clock() - t0
-        active = out.mode != off and out.valid      # as the service sends it
-        torque, sent_at = (out.torque if active else 0.0), t
-        add(t, truth, out, work)
+        torque, active, sent_at = safety[0], safety[1], t     # as the service sends it
+        add(t, truth, out, work, torque)
     return rec.result(scenario, dt)
 
 

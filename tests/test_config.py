@@ -124,7 +124,7 @@ ERRORS = [
     (["bus.fd=1"], ["bus.fd", "true or false"]),
     (["vehicle.mass"], ["vehicle.mass", "section.key=value"]),
     (["mass=1900"], ["mass=1900", "section.key=value"]),
-    (["foo.bar=1"], ["foo", "unknown section", "bus, dbc, controller, vehicle"]),
+    (["foo.bar=1"], ["foo", "unknown section", "bus, link, dbc, controller, vehicle", "torque_gate"]),
 ]
 
 

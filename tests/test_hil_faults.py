@@ -210,10 +210,14 @@ def test_format_faults_over_the_virtual_bus(kind, flag):
 def test_error_frames_at_their_rate_besides_the_traffic(clean):
     frames = run([Fault("error_frames", start=0.25, duration=0.5, rate=200.0, error_class=0x040)])
     err = [f for f in frames if f.is_error_frame]
+    restart = err.pop()                                              # bus-off ends with the controller's restart
+    assert (restart.arbitration_id, restart.timestamp) == (0x100, 0.75)
     assert len(err) == 100 and all(f.arbitration_id == 0x040 for f in err)
     assert np.allclose(np.diff([f.timestamp for f in err]), 0.005) and err[0].timestamp == 0.25
     assert {r.reason for f, r, _ in decoded(err)} == {"error_frame"}
     assert [key(f) for f in frames if not f.is_error_frame] == [key(f) for f in clean]
+    protocol = run([Fault("error_frames", start=0.25, duration=0.5, rate=200.0)])
+    assert {f.arbitration_id for f in protocol if f.is_error_frame} == {0x008}     # no restart: not a bus-off
     assert Fault("error_frames").frame_rate == DEFAULTS["error_frames.rate"] == 100.0
 
 

@@ -143,7 +143,8 @@ def test_command_roles_carry_the_scenario_request():
             "angle_deg": {"kind": "ramp", "start": 0.5, "end": 0.5001, "from": 0.0, "to": 30.0}}
     _, samples = collect(spec, 1.0)
     cmd = [(t, v) for r, t, v in samples if r == "command_angle"]
-    assert {v for r, _, v in samples if r == "command_mode"} == {1}
+    mode = [(t, v) for r, t, v in samples if r == "command_mode"]
+    assert {v for t, v in mode if t < 0.1} == {0} and {v for t, v in mode if t >= 0.1} == {1}   # switched on at 0.1 s
     assert cmd[0] == (0.0, 0.0)
     assert cmd[-1][1] == pytest.approx(30.0 * DEG, abs=0.05 * DEG)
 

@@ -25,7 +25,10 @@ class Car:
         self.codec = Codec(*load_interface(DEFAULT_MAP))
         self.status = []
 
-    def send_all(self, t, mode=1, angle_deg=10.0, steer_deg=0.0, corrupt_steering=False):
+    def send_all(self, t, mode=None, angle_deg=10.0, steer_deg=0.0, corrupt_steering=False):
+        """mode None: the driver switches angle mode on at 20 ms (the service engages on the switch)."""
+        if mode is None:
+            mode = 0 if t < 0.015 else 1
         e = self.codec.encode_signals
         frames = [e("VEHICLE_DYNAMICS", {"YAW_RATE": 0.0, "LAT_ACCEL": 0.0}, t),
                   e("STEERING", {"STEER_ANGLE": steer_deg}, t),
@@ -74,7 +77,7 @@ def test_engaged_angle_mode_sends_active_requests_with_counters(rig):
     assert len(reqs) == 30
     counters = [c for _, _, c in reqs]
     assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:]))
-    assert all(active == 1 for _, active, _ in reqs[1:])
+    assert all(active == 0 for _, active, _ in reqs[:2]) and all(active == 1 for _, active, _ in reqs[2:])
     assert max(t for t, _, _ in reqs) > 0.5                 # pushing toward the 10 deg request
     assert all(abs(t) <= LIMIT for t, _, _ in reqs)
 
@@ -127,6 +130,6 @@ def test_run_ends_with_an_inactive_zero_request():
     reqs = car.requests()
     service.close()
     car_bus.shutdown()
-    assert len(reqs) == 41 and reqs[-2][1] == 1         # 40 ticks engaged, then the goodbye frame
+    assert len(reqs) == 41 and reqs[-2][1] == 1         # 40 ticks (38 engaged), then the goodbye frame
     assert reqs[-1][:2] == (0.0, 0)
     assert service.stats.total().ticks == 40

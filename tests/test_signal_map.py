@@ -51,7 +51,7 @@ def test_our_map_binds_every_role_and_output():
     assert smap.roles["speed"].scale == pytest.approx(1 / 3.6)
     for name, m in smap.messages.items():
         assert m.counter == "COUNTER" and m.dlc == 8
-        assert (m.checksum, m.checksum_algorithm) == ((None, None) if name == "LATERAL_STATUS"
+        assert (m.checksum, m.checksum_algorithm) == ((None, None) if name in ("LATERAL_STATUS", "LATERAL_SAFETY")
                                                       else ("CHECKSUM", "lateral_can"))
     assert smap.outputs["torque_request"].range == (-50, 50)
 

@@ -19,6 +19,8 @@ from lateral_can.safety.engagement import State
 from lateral_can.safety.flags import Fault, Limit
 from lateral_can.safety.supervisor import SafetyParams, SupervisorParams
 from lateral_can.safety.torque_gate import Tick, TorqueLimits, violations
+from lateral_can.can.signal_map import load_interface
+from lateral_can.service import DEFAULT_MAP
 from lateral_can.sim import role_store
 
 DT = 0.01
@@ -31,7 +33,9 @@ class Car:
 
     def __init__(self, safety: SafetyParams = SafetyParams()) -> None:
         self.store = role_store()
-        self.controller = Controller(self.store, safety=safety)
+        _, smap = load_interface(DEFAULT_MAP)
+        self.controller = Controller(self.store, safety=safety,
+                                     role_messages={n: r.message for n, r in smap.roles.items()})
         self.values = dict(yaw_rate=0.0, lat_accel=0.0, speed=20.0, steer_angle=0.0, eps_torque=None,
                            driver_torque=0.0, eps_state=1, path_lat_error=0.3, path_heading_error=0.0,
                            path_curvature=0.0, path_curvature_rate=0.0, path_quality=3, command_mode=0,
@@ -47,13 +51,13 @@ class Car:
             return step(dt, request, measured, allowed, fault_ramp, hold)
         gate.step = spy
 
-    def tick(self, lateness: float = 0.0, bus_ok: bool = True, bad_frames: bool = False, dt: float = DT):
+    def tick(self, lateness: float = 0.0, bus_ok: bool = True, faulted: tuple = (), dt: float = DT):
         t = self.k * DT
         for role, value in self.values.items():
             if role not in self.silent:
                 self.store.set(role, self.controller.sent if value is None else float(value), t)
         self.k += 1
-        return self.controller.step(t, dt, lateness, bus_ok, bad_frames)
+        return self.controller.step(t, dt, lateness, bus_ok, faulted)
 
     def run(self, n: int, **kw):
         return [self.tick(**kw) for _ in range(n)]
@@ -173,13 +177,24 @@ def test_late_ticks_hold_the_torque_and_repeated_ones_fault():
     assert r.safety.faults & Fault.OVERRUN and r.safety.state == State.RAMP_DOWN
 
 
-@pytest.mark.parametrize("fault, kw", [(Fault.BUS_ERROR, dict(bus_ok=False)), (Fault.BAD_FRAMES, dict(bad_frames=True))])
+@pytest.mark.parametrize("fault, kw", [(Fault.BUS_ERROR, dict(bus_ok=False)), (Fault.BAD_FRAMES, dict(faulted=("VEHICLE_DYNAMICS",)))])
 def test_bus_and_frame_faults(fault, kw):
     car = Car()
     car.run(5)
     car.engage()
     rs = car.run(5, **kw)
     assert rs[0].safety.faults & fault and rs[2].safety.torque == 0.0 and rs[-1].safety.state == State.FAULT
+
+
+def test_bad_frames_of_a_message_the_mode_does_not_need_are_no_fault():
+    car = Car()
+    car.values["command_angle"] = 0.1
+    car.run(5)
+    car.engage(Mode.ANGLE)
+    rs = car.run(5, faulted=("PATH_ERRORS",))
+    assert rs[-1].safety.state == State.ACTIVE and rs[-1].safety.faults == 0
+    rs = car.run(5, faulted=("STEERING",))
+    assert rs[-1].safety.faults & Fault.BAD_FRAMES
 
 
 def test_a_silent_bus_faults_only_after_the_first_frame():
@@ -221,7 +236,8 @@ STEP = st.fixed_dictionaries(dict(
     command=st.sampled_from([0, 0, 1, 2, 2]), eps_state=st.sampled_from([1, 1, 1, 2, 3, 4]),
     lateness=st.sampled_from([0.0, 0.0, 0.0, 0.002, 0.006, 0.05]),
     dt=st.sampled_from([DT, DT, DT, DT, 0.02, 0.0, -0.01, math.nan]),
-    bus_ok=st.sampled_from([True, True, True, False]), bad_frames=st.sampled_from([False, False, False, True]),
+    bus_ok=st.sampled_from([True, True, True, False]),
+    faulted=st.sampled_from([(), (), (), ("VEHICLE_DYNAMICS",), ("PATH_ERRORS",)]),
     repeat=st.integers(1, 12)))
 
 
@@ -233,7 +249,7 @@ def check_sequence(steps) -> None:
         car.values.update(s["values"], command_mode=s["command"], eps_state=s["eps_state"])
         car.silent = s["silent"]
         for _ in range(s["repeat"]):
-            r = car.tick(lateness=s["lateness"], bus_ok=s["bus_ok"], bad_frames=s["bad_frames"], dt=s["dt"])
+            r = car.tick(lateness=s["lateness"], bus_ok=s["bus_ok"], faulted=s["faulted"], dt=s["dt"])
             x = r.safety
             last = sent[-1] if sent else 0.0
             assert math.isfinite(x.torque) and abs(x.torque) <= LIMITS.max_torque

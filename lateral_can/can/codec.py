@@ -85,6 +85,7 @@ REASONS = (ERROR_FRAME, UNMAPPED) + FRAME_REASONS + VALUE_REASONS
 
 TORQUE_OUTPUTS = ("torque_request", "request_active")
 STATUS_OUTPUTS = tuple(name for name in OUTPUT_ROLES if name.startswith("status_"))
+SAFETY_OUTPUTS = tuple(name for name in OUTPUT_ROLES if name.startswith("safety_"))
 
 
 class DecodeResult(NamedTuple):
@@ -477,6 +478,7 @@ class Codec:
         self._raw_tx: dict[str, _Tx] = {}
         self._torque_tx = self._output_tx(TORQUE_OUTPUTS)
         self._status_tx = self._output_tx(STATUS_OUTPUTS)
+        self._safety_tx = self._output_tx(SAFETY_OUTPUTS)
         self.ids = frozenset(self._rx)
         self.can_filters = [
             {"can_id": rx.frame_id, "can_mask": 0x1FFFFFFF if rx.extended else 0x7FF, "extended": rx.extended}
@@ -490,6 +492,10 @@ class Codec:
     @property
     def has_status_output(self) -> bool:
         return self._status_tx is not None
+
+    @property
+    def has_safety_output(self) -> bool:
+        return self._safety_tx is not None
 
     # ---- construction
 
@@ -643,6 +649,15 @@ class Codec:
         le, be, clamped = tx.encode_fields(state, faults, bank_angle, side_slip, curvature_est)
         return self._finish(tx, le, be, clamped, t)
 
+    def encode_safety(self, limits: int, override: bool, rejected_frames: int, late_ticks: int,
+                      t: float | None = None) -> Encoded | None:
+        """The safety report frame; None if the map has none.  Fields the map does not bind are left out."""
+        tx = self._safety_tx
+        if tx is None:
+            return None
+        le, be, clamped = tx.encode_fields(limits, 1 if override else 0, rejected_frames, late_ticks)
+        return self._finish(tx, le, be, clamped, t)
+
     def encode_signals(self, message: str, values: Mapping[str, float], t: float | None = None,
                        counter: int | None = None) -> Encoded:
         """Any message of the map from DBC-unit signal values (for emulators, fault injection
@@ -706,6 +721,10 @@ class Codec:
     def faulted(self, message: str) -> bool:
         """True while the last ``bad_limit`` or more frames of ``message`` were all bad."""
         return self._rx_by_name[message].consecutive_bad >= self.bad_limit
+
+    def rejected_total(self) -> int:
+        """Received frames of mapped messages discarded so far (duplicates not counted: they are no fault)."""
+        return sum(n for rx in self._rx.values() for reason, n in rx.rejected.items() if reason is not DUPLICATE)
 
     def faulted_messages(self) -> tuple[str, ...]:
         return tuple(rx.name for rx in self._rx.values() if rx.consecutive_bad >= self.bad_limit)

@@ -133,6 +133,10 @@ OUTPUT_ROLES: Mapping[str, tuple[str, str]] = MappingProxyType({
     "status_bank_angle": ("angle", "status"),
     "status_side_slip": ("angle", "status"),
     "status_curvature_est": ("curvature", "status"),
+    "safety_limits": (ENUM, "safety"),
+    "safety_override": (ENUM, "safety"),
+    "safety_rejected_frames": (ENUM, "safety"),
+    "safety_late_ticks": (ENUM, "safety"),
 })
 
 

@@ -6,9 +6,10 @@
     FAULT --faults gone and a new engage edge--> ACTIVE (or READY if the mode's inputs are not fresh)
     READY --not ready--> OFF
 
-An *engage edge* is the command's mode going from off to angle or cascade: a command
-that was already on when the service became ready, or that stayed on through an
-override or a fault, never engages by itself.  Torque may be non-zero only in ACTIVE
+An *engage edge* is the command's mode going from off to angle or cascade, both seen
+fresh: a command that was already on when the service became ready, that stayed on
+through an override or a fault, or that comes back on after the command message was
+lost (None: stale; it disengages like off), never engages by itself.  Torque may be non-zero only in ACTIVE
 and RAMP_DOWN; the torque gate does the ramp (``fast`` for a fault: zero within 3 ticks).
 """
 
@@ -44,15 +45,17 @@ class Engagement:
         self.state = State.OFF
         self.mode = Mode.OFF
         self._after_ramp = State.READY
-        self._last_requested = Mode.OFF
+        self._last_requested: Mode | None = None
 
-    def step(self, ready: bool, requested: Mode, mode_ready: bool, faults: int, override: bool,
+    def step(self, ready: bool, requested: Mode | None, mode_ready: bool, faults: int, override: bool,
              torque_zero: bool) -> Transition:
         """One tick.  `ready`: the estimation inputs are fresh and valid; `requested`: the command's
-        mode (OFF when the command is stale); `mode_ready`: the requested mode's inputs are fresh;
+        mode (None while the command is stale); `mode_ready`: the requested mode's inputs are fresh;
         `faults`: Fault bits present now; `torque_zero`: the gate's last output was zero."""
-        edge = requested != Mode.OFF and self._last_requested == Mode.OFF
+        edge = requested is not None and requested != Mode.OFF and self._last_requested == Mode.OFF
         self._last_requested = requested
+        if requested is None:
+            requested = Mode.OFF
         state, reason = self.state, None
         if state == State.ACTIVE:
             if faults:

@@ -133,11 +133,16 @@ class Supervisor:
         if self._late_run >= p.overrun_limit:
             faults |= Fault.OVERRUN
         self._hold = late
-        override = self.override.step(dt, inp.driver_torque).override
+        driver = inp.driver_torque
+        if driver == driver:
+            override = self.override.step(dt, driver).override
+        else:                       # stale: a missing input (not ready, or STALE while active), not a hand
+            self.override.reset()
+            override = False
         self._override = override
         self._fresh = fresh
         ready = fresh and plausible.ok
-        t = self.engagement.step(ready, inp.requested, not inp.missing and eps_usable, faults, override,
+        t = self.engagement.step(ready, inp.requested if inp.command_fresh else None, not inp.missing and eps_usable, faults, override,
                                  self._torque == 0.0)
         self.latched = self.latched | faults if t.state == State.FAULT or t.fast else 0
         self.faults = faults
