@@ -11,7 +11,7 @@
 
 The lateral limiter acts on the shaped reference, not on the TTC's raw command: cut
 before the filter, the TTC does not see its command limited and winds up (bank-13-19
-then ends 14 m off the path; docs/safety_lateral.md).  When it cuts, the SAC gets the
+then ends 14 m off the path; docs/safety.md).  When it cuts, the SAC gets the
 limited angle with its finite-difference rate and no feedforward acceleration.  In
 angle mode the request is an explicit steering-wheel angle, so only the angle and
 rate bounds apply (ISO 11270's acceleration and jerk are bounds on a commanded path).

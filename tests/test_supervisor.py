@@ -172,9 +172,8 @@ def test_late_ticks_hold_the_torque_and_repeated_ones_fault():
     before = car.tick().safety.torque
     r = car.tick(lateness=0.006)
     assert r.safety.limits & Limit.OVERRUN_HOLD and r.safety.torque == before and r.safety.faults == 0
-    car.tick(lateness=0.006)
-    r = car.tick(lateness=0.006)
-    assert r.safety.faults & Fault.OVERRUN and r.safety.state == State.RAMP_DOWN
+    rs = car.run(9, lateness=0.006)
+    assert not rs[-2].safety.faults and rs[-1].safety.faults & Fault.OVERRUN and rs[-1].safety.state == State.RAMP_DOWN
 
 
 @pytest.mark.parametrize("fault, kw", [(Fault.BUS_ERROR, dict(bus_ok=False)), (Fault.BAD_FRAMES, dict(faulted=("VEHICLE_DYNAMICS",)))])

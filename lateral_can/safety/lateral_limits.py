@@ -22,7 +22,7 @@ limits, in this order (each clip reports its Limit bit):
     ANGLE       |theta| <= max_angle
     ANGLE_RATE  |theta - theta_prev| <= max_angle_rate*dt
 
-Differences from openpilot (docs/safety_lateral.md):
+Differences from openpilot (docs/safety.md):
 
 * roll allowance g*sin(bank) instead of g*phi (6.04 instead of 6.50 m/s^2 on a 38 deg bank);
 * the jerk bound acts on the change of the command at this tick's speed and bank (for a

@@ -2,7 +2,7 @@
 
 Per tick, from the decoded SI values (ISO 8855 signs) of the yaw rate, lateral
 acceleration, speed, steering-wheel angle and, optionally, the EPS and driver torques,
-each role is judged plausible or not, with a reason (docs/safety_plausibility.md):
+each role is judged plausible or not, with a reason (docs/safety.md):
 
 - NONFINITE: NaN/inf (the codec stores no such value, so for the four required roles it
   means "not received yet / stale").  It marks the role implausible for that tick only
@@ -118,7 +118,7 @@ class PlausibilityParams:
     of 1.5 m/s^2 covers public roads (superelevation up to 8-10 %, crown, body roll); on a
     banked test track set it to g*sin(largest bank) (a bank beyond it reads as an a_y
     offset: the two are indistinguishable to these three signals).
-    Justification: docs/safety_plausibility.md.
+    Justification: docs/safety.md.
     """
 
     yaw_rate_max: float = 2.0           # rad/s

@@ -36,7 +36,7 @@ EPS_READY, EPS_ACTIVE, EPS_FAULT = 1, 2, 3
 @dataclass(frozen=True)
 class SupervisorParams:
     overrun_bound: float = 0.005    # s: a tick later than this holds its torque (Limit.OVERRUN_HOLD)
-    overrun_limit: int = 3          # that many late ticks in a row: Fault.OVERRUN
+    overrun_limit: int = 10         # that many late ticks in a row (the loop has not kept up for 0.1 s): Fault.OVERRUN
     bus_timeout: float = 0.1        # s without any frame (after the first): Fault.BUS_SILENT
 
     def __post_init__(self) -> None:

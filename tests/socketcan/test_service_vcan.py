@@ -136,8 +136,10 @@ def test_service_and_emulator_close_the_loop_and_cantools_decodes_the_requests(v
 
     # inactive zero torque until the car's sensors and cascade command arrive, then active to the end
     first = next(i for i, (_, active) in enumerate(values) if active)
-    first_command = next(f for f in dumped if f.arbitration_id == COMMAND)
-    assert first_command.data[0] & 3 == 2, "the scenario commands cascade mode"
+    # the scenario's driver switches cascade on 0.1 s into the drive (an engage edge after "off")
+    commands = [f for f in dumped if f.arbitration_id == COMMAND]
+    first_command = next(f for f in commands if f.data[0] & 3 == 2)
+    assert commands[0].data[0] & 3 == 0, "the switch is off first: the service engages on the edge"
     before = [f for f in frames if f.timestamp < first_command.timestamp]
     engaged = [active for _, active in values[first:-1]]
     print(f"{len(before)} requests before the first command frame; first active request #{first}, "
