@@ -15,6 +15,10 @@ then ends 14 m off the path; docs/safety.md).  When it cuts, the SAC gets the
 limited angle with its finite-difference rate and no feedforward acceleration.  In
 angle mode the request is an explicit steering-wheel angle, so only the angle and
 rate bounds apply (ISO 11270's acceleration and jerk are bounds on a commanded path).
+While the limiter cuts, the TTC's adaptation is frozen (its adaptive laws would
+integrate an error the cut command cannot remove: engaging 0.1 m off the path at 20 m/s
+then grew into an 18 m oscillation), and on engagement the path errors reach the TTC
+blended in over `engage_blend` s, so the TTC starts from no error instead of a step.
 
 Controllers are chosen by name (`TTCS`, `SACS`); any TTC cascades with any SAC.
 The chain holds the controller's nominal models (`vehicle`, `eps`): every block is
@@ -80,8 +84,11 @@ class ChainParams:
     reference: ReferenceParams = field(default_factory=ReferenceParams)
     path: PathPredictorParams = field(default_factory=PathPredictorParams)
     lateral_limits: LateralLimits = field(default_factory=LateralLimits)
+    engage_blend: float = 1.5   # s: time constant over which the path errors at engagement reach the TTC (0: at once)
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.engage_blend) and self.engage_blend >= 0.0):
+            raise ValueError(f"chain.engage_blend must be a finite number of seconds >= 0, got {self.engage_blend!r}")
         for layer, name, table, params in (("ttc", self.ttc, TTCS, self.ttc_params),
                                            ("sac", self.sac, SACS, self.sac_params)):
             if name not in table:
@@ -144,6 +151,9 @@ class Chain:
         self._inv_m = 1.0 / params.vehicle.mass
         self._limit = params.eps.torque_limit
         self._mode = Mode.OFF
+        self._cut = False          # the lateral limiter cut the last tick's command: the TTC does not adapt
+        self._blend = (0.0, 0.0)   # m, rad: the part of the path errors not yet handed to the TTC
+        self._blend_decay = math.exp(-0.01 / params.engage_blend) if params.engage_blend > 0.0 else 0.0
 
     def reset(self) -> None:
         for block in (self.ekf, self.smo, self.ttc, self.sac, self.reference, self.path, self.limiter,
@@ -158,7 +168,8 @@ class Chain:
         delta = steer_angle / ratio
         ekf = self.ekf.step(dt, yaw_rate, lat_accel, speed, delta)
         obs = self.smo.step(dt, steer_angle, torque_applied)
-        if mode != self._mode:
+        entered = mode != self._mode
+        if entered:
             start = obs[0] if obs[3] else steer_angle
             self.reference.reset(start)
             self.limiter.reset(start)
@@ -170,8 +181,14 @@ class Chain:
         if mode == _CASCADE:
             beta, bank = (ekf[0], ekf[3] * self._inv_m) if ekf[5] else (0.0, 0.0)
             path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, yaw_rate, beta)
-            ttc = self.ttc.step(dt, new_tuple(TTCInput, (path[0], path[1], kappa, kappa_rate, speed, yaw_rate,
-                                                         beta, delta, bank)), adapt)
+            if entered:                        # blend in: the errors at engagement fade over engage_blend s
+                self._blend = (path[0], path[1])
+            else:
+                k = self._blend_decay
+                self._blend = (self._blend[0] * k, self._blend[1] * k)
+            ttc = self.ttc.step(dt, new_tuple(TTCInput, (path[0] - self._blend[0], path[1] - self._blend[1], kappa,
+                                                         kappa_rate, speed, yaw_rate, beta, delta, bank)),
+                                adapt and not self._cut)
             delta_des, valid, kappa_est = ttc[0], ttc[1] and path[2], ttc[2]
             target = delta_des * ratio
         else:
@@ -183,6 +200,7 @@ class Chain:
         theta_ref = ref[0]
         lim = limiter.step(dt, theta_ref, speed, ekf[4] if ekf[5] else 0.0)
         limits = lim[1]
+        self._cut = limits != 0
         if limits:
             ref = (lim[0], (lim[0] - previous) / dt, 0.0)
         sac = self.sac.step(dt, new_tuple(SACInput, (ref[0], ref[1], ref[2], steer_angle, obs)), adapt)

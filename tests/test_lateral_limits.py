@@ -20,7 +20,7 @@ from lateral_can.models.vehicle import G, VehicleParams, bank_angle
 from lateral_can.safety.flags import Limit
 from lateral_can.safety.lateral_limits import LateralLimiter, LateralLimits, LimitedAngle
 from lateral_can.scenarios import Scenario, load, names
-from lateral_can.sim import Recorder, SimConfig, failed_criteria, role_store
+from lateral_can.sim import Recorder, SimConfig, failed_criteria, role_store, run
 
 DEG = math.pi / 180.0
 DT = 0.01
@@ -500,3 +500,13 @@ def test_step_cost():
         ours.append(timeit.timeit(lambda: (step(DT, 2.0, 20.0, 0.05), step(DT, -2.0, 20.0, 0.05)), number=1000) / 2000)
         ref.append(timeit.timeit(lambda: ekf_step(DT, 0.1, 2.0, 20.0, 0.01), number=1000) / 1000)
     assert statistics.median(ours) < 0.4 * statistics.median(ref)
+
+
+def test_the_limiter_in_the_loop_does_not_wind_up_the_ttc():
+    """Engaging 0.1 m off a straight path at 20 m/s: the ISO jerk bound cuts the TTC's first
+    commands.  With the TTC's adaptation running on through the cuts the loop went into a
+    growing oscillation (18.6 m off the path in 6 s); frozen while the limiter cuts, and with the
+    engagement errors blended in, it converges without overshooting the start."""
+    spec = {"name": "engage-offset", "mode": "cascade", "duration": 6.0, "speed": 20.0, "initial": {"e_y": 0.1}}
+    result = run(spec, SimConfig())
+    assert result.metrics["lat_err_max_m"] <= 0.11 and result.metrics["lat_err_final_m"] <= 0.02
