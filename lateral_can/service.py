@@ -77,6 +77,7 @@ class Service:
         self.on_tick = on_tick
         self.last: TickResult | None = None
         self._last_index = -1
+        self._faulted: tuple[str, ...] = ()
 
     def _on_frame(self, msg: can.Message) -> None:
         self.codec.decode(msg, self.timer.time())
@@ -93,7 +94,10 @@ class Service:
         dt = (tick.index - self._last_index) * self.period if self._last_index >= 0 else self.period
         self._last_index = tick.index
         codec = self.codec
-        r = self.controller.step(t, dt, tick.lateness, self.link.healthy, codec.faulted_messages())
+        faulted = codec.faulted_messages()
+        if faulted != self._faulted:
+            self._report_bad_frames(t, faulted)
+        r = self.controller.step(t, dt, tick.lateness, self.link.healthy, faulted)
         s = r.safety
         encoded = codec.encode_torque(s.torque, s.active, t)
         if encoded is not None:
@@ -103,6 +107,13 @@ class Service:
             self._send_status(r, t)
         self.last = r
         return r
+
+    def _report_bad_frames(self, t: float, faulted: tuple[str, ...]) -> None:
+        for name in set(faulted) - set(self._faulted):
+            st = self.codec.stats(name)
+            why = {k: v for k, v in {**st.rejected, **st.value_rejects}.items() if v}
+            log.warning("t=%.2f %s: %d bad frames in a row (so far %s)", t, name, st.consecutive_bad, why)
+        self._faulted = faulted
 
     def _send_status(self, r: TickResult, t: float) -> None:
         codec, out, s = self.codec, r.out, r.safety

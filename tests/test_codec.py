@@ -192,7 +192,11 @@ def test_out_of_range_value_is_counted_and_its_role_not_updated(codec):
     assert codec.store.value("yaw_rate") == pytest.approx(5.0 * DEG) and codec.store.time("yaw_rate") == 0.0
     assert codec.store.value("lat_accel") == pytest.approx(1.0) and codec.store.time("lat_accel") == 0.01
     stats = codec.stats("VEHICLE_DYNAMICS")
-    assert stats.value_rejects == {"yaw_rate:range": 1} and stats.accepted == 2 and stats.consecutive_bad == 1
+    assert stats.value_rejects == {"yaw_rate:range": 1} and stats.accepted == 2
+    assert stats.consecutive_bad == 0                    # the frame is intact: no bad-frame run (the role goes stale)
+    for k in range(2, 12):
+        codec.decode(dynamics(codec, yaw=320.0), 0.01 * k)
+    assert not codec.faulted("VEHICLE_DYNAMICS") and codec.store.time("yaw_rate") == 0.0
 
 
 FLOAT_DBC = """VERSION ""

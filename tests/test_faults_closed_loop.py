@@ -61,7 +61,6 @@ CASES = {
                    Fault.IMPLAUSIBLE | Fault.ESTIMATOR, 0.6),
     "garbage-lat-accel": ([dict(kind="garbage", role="lat_accel", **W)], Fault.IMPLAUSIBLE | Fault.ESTIMATOR, 0.3),
     "eps-fault": ([dict(kind="eps_fault", state=3, **W)], Fault.EPS, 0.03),
-    "eps-unavailable": ([dict(kind="eps_fault", state=4, **W)], Fault.EPS, 0.03),
     "bus-off": ([dict(kind="error_frames", error_class=0x040, rate=50.0, **W)], Fault.BUS_ERROR, 0.05),
     "error-burst": ([dict(kind="error_frames", rate=200.0, **W)], Fault.BUS_ERROR, 0.08),
     "spoof": ([dict(kind="flood", rate=10000.0, duplicates=0.5, payload="random", **W)], Fault.BAD_FRAMES, 0.05),
@@ -94,6 +93,17 @@ def test_fault_detected_torque_zero_within_3_ticks_and_recovery_after_a_new_enga
     after = t > on + 0.3
     assert (state[after] == State.ACTIVE).all() and (bits[after] == 0).all()
     assert np.abs(torque[after]).max() > 1.0
+
+
+def test_eps_temporarily_unavailable_holds_zero_torque_and_resumes_after_it():
+    """EPS_STATE 4 (it timed out, say) 2-3 s: it takes no torque, so the service sends inactive
+    zero torque within 3 ticks, stays engaged without a fault, and steers again once the EPS
+    is back (the EPS wants the active flag off for its recovery time, then a new rising edge)."""
+    _, t, state, bits, torque, active = run(spec([dict(kind="eps_fault", state=4, **W)], "eps-away", command=False))
+    away = (t >= START + 0.03) & (t < END)
+    assert (torque[away] == 0.0).all() and not active[away].any()
+    assert (state[t > 0.5] == State.ACTIVE).all() and (bits == 0).all()
+    assert np.abs(torque[t > END + 0.5]).max() > 1.0 and active[t > END + 0.5].all()
 
 
 def test_flood_of_unrelated_ids_and_copies_leaves_the_torque_unchanged():

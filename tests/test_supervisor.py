@@ -133,7 +133,6 @@ def test_driver_override_ramps_down_at_the_down_rate_and_hands_over():
     (Fault.STALE, lambda car: car.silent.add("yaw_rate")),
     (Fault.STALE, lambda car: car.silent.add("path_lat_error")),
     (Fault.EPS, lambda car: car.values.update(eps_state=3)),
-    (Fault.EPS, lambda car: car.values.update(eps_state=4)),
     (Fault.IMPLAUSIBLE, lambda car: car.values.update(yaw_rate=5.0)),
 ])
 def test_a_fault_while_active_zeroes_the_torque_within_3_ticks_and_latches(fault, change):
@@ -148,6 +147,21 @@ def test_a_fault_while_active_zeroes_the_torque_within_3_ticks_and_latches(fault
     assert all(rs[i].safety.torque == 0.0 for i in range(first + 2, len(rs)))
     assert rs[first].safety.state == State.RAMP_DOWN and rs[first].safety.reason == "fault"
     assert rs[-1].safety.state == State.FAULT and rs[-1].safety.faults & fault and not rs[-1].safety.active
+
+
+def test_eps_temporarily_unavailable_zeroes_the_torque_and_resumes_without_a_fault():
+    car = Car()
+    car.values["path_lat_error"] = 3.0
+    car.run(5)
+    car.engage()
+    assert abs(car.tick().safety.torque) > 5.0
+    car.values["eps_state"] = 4
+    rs = car.run(10)
+    assert all(r.safety.torque == 0.0 and not r.safety.active for r in rs[2:])
+    assert all(r.safety.state == State.ACTIVE and r.safety.faults == 0 for r in rs)
+    car.values["eps_state"] = 1
+    rs = car.run(10)
+    assert rs[0].safety.active and abs(rs[-1].safety.torque) > 5.0
 
 
 def test_fault_latches_until_gone_and_a_new_engage():

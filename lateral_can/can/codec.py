@@ -24,8 +24,11 @@ the live service, replay and tests share it.  Only mapped IDs are decoded (``ids
    stale; the frame's other roles are stored.  A role under a multiplexer is read only
    from frames of its pages; other pages leave it untouched.
 
-Each message keeps a run of bad frames (rejected, or with a dropped value), reset by a
-clean frame, for a supervisor that faults after N in a row (panda's 5: ``bad_limit``).
+Each message keeps a run of bad frames (rejected by a frame check), reset by a
+well-formed frame, for a supervisor that faults after N in a row (panda's 5:
+``bad_limit``).  A value out of range is not a bad frame: the frame is intact, the value
+is dropped and its role goes stale (a lane camera's lateral error beyond its range when
+the car is far off the lane is a missing input, not a broken bus).
 
 Fast path: the signal layout (start bit, length, byte order, sign, scale, offset) comes
 from the pre-resolved cantools ``Message`` objects, and for each message one small
@@ -596,8 +599,8 @@ class Codec:
             return rx.clean
         if bad is MULTIPLEXER:
             return self._reject(rx, bad)
-        rx.accepted += 1
-        rx.consecutive_bad += 1
+        rx.accepted += 1                 # a well-formed frame with a value out of range: its role goes stale
+        rx.consecutive_bad = 0
         return rx.results[bad]
 
     @staticmethod

@@ -22,8 +22,9 @@ Reception does not use ``can.Notifier``: in python-can 4.6.1 an exception from `
 its file-descriptor path (socketcan) goes to the loop's exception handler, skips the
 listeners' ``on_error`` and leaves the reader registered (python-can #1865), and on its
 thread path it calls ``on_error`` and then kills the thread with a traceback on stderr.
-Here a bus with ``fileno()`` is read by ``loop.add_reader`` (one frame per wake-up, like
-the Notifier), any other (``virtual``) by a thread handing frames over with
+Here a bus with ``fileno()`` is read by ``loop.add_reader``, up to READ_BATCH frames a
+wake-up (the Notifier reads one: a busy or slow loop then falls behind the bus, the
+socket's queue overflows and the counters see the lost frames), any other (``virtual``) by a thread handing frames over with
 ``call_soon_threadsafe``; a failing ``recv`` takes the link down instead.
 
 Error frames are counted and classified here (SocketCAN puts the class bits of
@@ -47,6 +48,7 @@ from typing import Awaitable, Callable, NamedTuple
 import can
 
 log = logging.getLogger(__name__)
+READ_BATCH = 32          # frames read per wake-up of the loop's reader, at most
 
 # linux/can/error.h: error classes (in the error frame's can_id) ...
 CAN_ERR_CRTL = 0x004
@@ -370,12 +372,14 @@ class BusLink:
             self._reader_thread = None
 
     def _readable(self, bus: can.BusABC) -> None:
-        try:
-            msg = bus.recv(timeout=0.0)
-        except (can.CanError, OSError) as exc:
-            self._receive_failed(exc)
-            return
-        if msg is not None:
+        for _ in range(READ_BATCH):
+            try:
+                msg = bus.recv(timeout=0.0)
+            except (can.CanError, OSError) as exc:
+                self._receive_failed(exc)
+                return
+            if msg is None:
+                return
             self._deliver(msg)
 
     def _read_thread(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop, stop: threading.Event,

@@ -96,6 +96,7 @@ class Supervisor:
         self._late_run = 0
         self._post_faults = 0      # found after the chain, used at the next tick
         self._hold = False
+        self._eps_away = False
         self._eps = math.nan
         self._torque = 0.0         # the gate's last output
         self._transition = None
@@ -121,8 +122,12 @@ class Supervisor:
             faults |= Fault.STALE
         eps_state = inp.eps_state
         eps_usable = eps_state != eps_state or eps_state in (EPS_READY, EPS_ACTIVE)
-        if eps_state == EPS_FAULT or (engaged and not eps_usable):
+        if eps_state == EPS_FAULT:
             faults |= Fault.EPS
+        # EPS off or temporarily unavailable while engaged (it timed out a late request, say): it
+        # takes no torque, so the torque goes to zero in 3 ticks and the frames go inactive until
+        # the EPS is back; the engagement stays (openpilot's temporary steering fault)
+        self._eps_away = engaged and not eps_usable and eps_state != EPS_FAULT
         fresh = inp.estimation_ready
         plausible = self.plausibility.step(dt, chain_input.yaw_rate, chain_input.lat_accel, chain_input.speed,
                                            chain_input.steer_angle)
@@ -166,12 +171,13 @@ class Supervisor:
             t = later if later.reason else t._replace(fast=later.fast)
             self._transition = t
             self.latched |= post
-        allowed = t.state == State.ACTIVE
-        fast = t.fast
+        away = self._eps_away and t.state == State.ACTIVE
+        allowed = t.state == State.ACTIVE and not away
+        fast = t.fast or away
         gate = self.gate.step(dt, request, self._eps, allowed, fault_ramp=fast, hold=self._hold)
         self._torque = gate.torque
-        limits = gate.limits | getattr(out, "limits", 0)
+        limits = gate.limits | out.limits
         state = t.state
-        active = state in (State.ACTIVE, State.RAMP_DOWN) and not (state == State.RAMP_DOWN and gate.torque == 0.0)
+        active = (state == State.ACTIVE and not away) or (state in (State.ACTIVE, State.RAMP_DOWN) and gate.torque != 0.0)
         return new_tuple(SafetyOutput, (gate.torque, active, state, self.faults | post | self.latched, limits,
                                         out.torque, self._override, t.reason, not health.ok))
