@@ -225,7 +225,8 @@ class Emulator:
         powered = not (state is _OFF or state is _FAULT)
         k_fast = _fresh_until(k, tq, h, timeout, never) if state is _ACTIVE and a and q - q == 0.0 else -1
         k_body = k - k % n_body + n_body
-        k_sample = k + gap[k % len(gap)]
+        cycle = len(gap)
+        k_sample = k + gap[k % cycle]
         k_event = min(k_body, k_sample, k_cur) - 1       # the step at whose end the next event is due
         for k in range(k, n_end):
             # EPS unit (EpsController.step)
@@ -314,12 +315,14 @@ class Emulator:
                     self._k = k
                     gear.theta, gear.rate, ecu.torque, ecu.state = theta, w, torque, state
                     sample(k, out)
-                    k_sample += gap[k % len(gap)]
+                    k_sample += gap[k % cycle]
                 if k == k_cur:
                     q, a, tq = cur
                     k_fast = _fresh_until(k, tq, h, timeout, never) if state is _ACTIVE and a and q - q == 0.0 else -1
                     k_cur = never
-                k_event = min(k_body, k_sample, k_cur) - 1
+                k_event = (k_body if k_body < k_sample else k_sample) - 1
+                if k_cur <= k_event:
+                    k_event = k_cur - 1
         self._k = n_end
         gear.theta, gear.rate, gear.rack, gear.rack_rate = theta, w, x, wr
         ecu.state, ecu.target, ecu.lagged, ecu.torque, ecu._i = state, target, lagged, torque, i

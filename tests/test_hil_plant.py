@@ -350,10 +350,11 @@ def test_the_emulator_steers_the_car():
 
 
 def test_plant_step_cost():
-    """Median cost of one 1 ms plant step with sensors, in a 100 Hz call pattern: about
-    8-9 us on this machine (22 us before the multi-rate plant, measured alongside); the
-    bound, about twice the figure to allow for the shared machine's load, catches gross
-    regressions such as the single-rate plant."""
+    """Median cost of one 1 ms plant step with every sensor role, in a 100 Hz call pattern:
+    about 6.9 us on this machine (9.0 us with a Truth built per sampling instant, 22 us
+    before the multi-rate plant, measured alongside); the bound, over twice the figure to
+    allow for the shared machine's load, catches gross regressions such as the single-rate
+    plant."""
     emu = Emulator({"name": "c", "mode": "cascade", "duration": 60.0, "speed": 20.0,
                     "curvature": {"kind": "sine", "amplitude": 0.003, "period": 8.0}}, EmulatorParams())
     clock = [0.0]

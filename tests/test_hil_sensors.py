@@ -178,3 +178,30 @@ def test_a_subset_of_roles_is_the_full_set_filtered(roles):
 def test_unknown_roles_are_rejected():
     with pytest.raises(ValueError, match="unknown role"):
         Emulator(CRUISE, roles=("yaw_rate", "yaw"))
+
+
+class _Store:
+    """A role store as lateral_can.can.codec.RoleStore has it: index, values, times."""
+
+    def __init__(self, roles):
+        self.index = {r: i for i, r in enumerate(roles)}
+        self.values = [math.nan] * len(roles)
+        self.times = [-math.inf] * len(roles)
+
+
+def test_samples_into_a_store_are_the_latest_of_the_list():
+    """With a store the samples are written there (only the roles it has; StepResult.samples
+    empty): after each call, each role's value and time are its latest sample of the list."""
+    roles = ("yaw_rate", "speed", "eps_state", "path_curvature", "command_mode", "no_such_role")
+    store = _Store(roles)
+    listed, stored = Emulator(CRUISE, seed=9), Emulator(CRUISE, seed=9, store=store)
+    latest = {}
+    for k in range(1, 201):
+        request = (1.5 * math.sin(0.1 * k), True, (k - 1) * 0.01)
+        for role, t, value in listed.step(k * 0.01, *request).samples:
+            latest[role] = (t, value)
+        assert stored.step(k * 0.01, *request).samples == []
+        for role in roles[:-1]:
+            i = store.index[role]
+            assert (store.times[i], store.values[i]) == latest[role], role
+    assert math.isnan(store.values[-1]) and store.times[-1] == -math.inf

@@ -7,8 +7,9 @@ lateral_can sim --list` (the start-up: interpreter, imports) and `sim -s NAME` f
 scenario, interleaved, so a shared machine's load falls on all alike; the figure is the
 median wall time minus the median start-up, and the scenario's duration over it (x real
 time, the issue asks >= 100).  Then, in-process, the median cost per 10 ms tick of the
-parts of lateral_can.sim.run's loop (the same calls, timed one by one): Emulator.step,
-the samples into the role store, InputReader.read, Chain.step, Recorder.add.
+parts of lateral_can.sim.run's loop (the same calls, timed one by one): Emulator.step
+(its samples written into the role store), Controller.step (input reader, supervisor,
+chain, gate; the reader alone timed beside it, a pure read) and Recorder.add.
 """
 
 import math
@@ -18,8 +19,8 @@ import sys
 import time
 
 from hil import Emulator
-from lateral_can.chain import Chain, Mode
-from lateral_can.inputs import InputReader
+from lateral_can.can.signal_map import load_interface
+from lateral_can.controller import Controller
 from lateral_can.scenarios import load
 from lateral_can.sim import Recorder, SimConfig, role_store
 
@@ -33,32 +34,26 @@ def wall(args: list[str]) -> float:
 def parts(name: str, config: SimConfig = SimConfig()) -> dict[str, float]:
     """Median us per tick of each part of the sim loop."""
     spec = load(name)
-    emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles)
-    chain, store, rec = Chain(config.chain), role_store(config.signal_map), Recorder()
-    reader, index, values, times = InputReader(store), store.index, store.values, store.times
-    clock, dt = time.perf_counter, config.dt
-    spent: dict[str, list[float]] = {k: [] for k in ("emulator", "store", "reader", "chain", "recorder")}
+    store = role_store(config.signal_map)
+    emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles, store=store)
+    _, smap = load_interface(config.signal_map)
+    controller = Controller(store, config.chain, config.safety, {n: r.message for n, r in smap.roles.items()})
+    rec, read, clock, dt = Recorder(), controller.reader.read, time.perf_counter, config.dt
+    spent: dict[str, list[float]] = {k: [] for k in ("emulator", "controller", "(reader)", "recorder")}
     torque, active, sent_at = 0.0, False, -math.inf
     for k in range(int(round(spec["duration"] / dt))):
         t = k * dt
         a = clock()
-        samples, truth = emu.step(t, torque, active, sent_at)
+        truth = emu.step(t, torque, active, sent_at)[1]
         b = clock()
-        for role, ts, value in samples:
-            i = index.get(role)
-            if i is not None:
-                values[i] = value
-                times[i] = ts
+        read(t, controller.sent)
         c = clock()
-        inp = reader.read(t, torque).chain
+        _, out, safety = controller.step(t, dt)
         d = clock()
-        out = chain.step(dt, inp)
+        torque, active, sent_at = safety[0], safety[1], t
+        rec.add(t, truth, out, d - c, torque)
         e = clock()
-        active = out.mode != Mode.OFF and out.valid
-        torque, sent_at = (out.torque if active else 0.0), t
-        rec.add(t, truth, out, e - d)
-        f = clock()
-        for key, x in zip(spent, (b - a, c - b, d - c, e - d, f - e)):
+        for key, x in zip(spent, (b - a, d - c, c - b, e - d)):
             spent[key].append(x)
     return {k: statistics.median(v) * 1e6 for k, v in spent.items()}
 
@@ -75,8 +70,9 @@ def main(rounds: int = 7, names: tuple[str, ...] = ("bank-lanes", "ttc-ramp-0.00
         duration = load(name)["duration"]
         work = statistics.median(runs[name]) - start
         p = parts(name)
+        total = p["emulator"] + p["controller"] + p["recorder"]
         print(f"{name} ({duration:g} s): {work:.3f} s, {duration / work:.0f}x real time; per tick "
-              + ", ".join(f"{k} {v:.1f}" for k, v in p.items()) + f" us (sum {sum(p.values()):.1f})")
+              + ", ".join(f"{k} {v:.1f}" for k, v in p.items()) + f" us (sum {total:.1f})")
 
 
 if __name__ == "__main__":
