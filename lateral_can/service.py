@@ -78,6 +78,7 @@ class Service:
         self.last: TickResult | None = None
         self._last_index = -1
         self._faulted: tuple[str, ...] = ()
+        self._bad_line: dict[str, float] = {}
 
     def _on_frame(self, msg: can.Message) -> None:
         self.codec.decode(msg, self.timer.time())
@@ -109,7 +110,11 @@ class Service:
         return r
 
     def _report_bad_frames(self, t: float, faulted: tuple[str, ...]) -> None:
+        """A log line when a message starts a bad-frame run, at most one a second per message."""
         for name in set(faulted) - set(self._faulted):
+            if t < self._bad_line.get(name, -math.inf):
+                continue
+            self._bad_line[name] = t + 1.0
             st = self.codec.stats(name)
             why = {k: v for k, v in {**st.rejected, **st.value_rejects}.items() if v}
             log.warning("t=%.2f %s: %d bad frames in a row (so far %s)", t, name, st.consecutive_bad, why)
