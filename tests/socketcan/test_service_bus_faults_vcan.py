@@ -29,9 +29,11 @@ no edge.  Time bounds are generous; the checks are orderings, counts and status 
 
 from __future__ import annotations
 
+import collections
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -102,6 +104,7 @@ FEW_TICKS = 5                 # ticks a frame may take to act in the guest (see 
 DOWN_S = 1.0
 SLACK = 1.5                   # s, guest scheduling on top of a time bound
 LINK = LinkParams()
+SO_RCVBUFFORCE = 33           # asm-generic/socket.h (the socket module does not name it)
 RAMP_DOWN_BUS = r"t=([\d.]+) state RAMP_DOWN \(fault\), faults \S*BUS_ERROR"   # left ACTIVE for the bus fault
 
 SCENARIO = """\
@@ -226,6 +229,10 @@ class Observer:
         ids = (REQUEST, STATUS, COMMAND, EPS)
         self.bus = can.Bus(channel=name, interface="socketcan", ignore_config=True,
                            can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
+        try:        # room for seconds of frames should this thread be starved (root: beyond rmem_max)
+            self.bus.socket.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 1 << 22)
+        except OSError:
+            self.bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         self.seen: list[Seen] = []
         self.errors: list[tuple[float, int | None]] = []
         self._stop = threading.Event()
@@ -485,7 +492,10 @@ def test_interface_down_and_up_while_steering(iface, procs, scenario):
     held = [status(s.msg) for s in obs.of(STATUS, after=t_hold - 0.5, before=again.t_edge)]
     requests_after_up = [request(s.msg) for s in obs.of(REQUEST, after=t_up, before=again.t_edge)]
     # counts low enough for a guest that misses half of its ticks, high enough that the checks bite
-    assert len(after_up) >= 3 and len(held) >= 1 and len(requests_after_up) >= 10
+    seen_after_up = sorted(collections.Counter(hex(x.msg.arbitration_id) for x in obs.seen if x.t > t_up).items())
+    assert len(after_up) >= 3 and len(held) >= 1 and len(requests_after_up) >= 10, (
+        len(after_up), len(held), len(requests_after_up), t_up, t_first_back, t_hold, again, seen_after_up,
+        service.log[-3000:])
     assert all(state == FAULT_CODE and faults & Fault.BUS_ERROR for state, faults in after_up), after_up
     assert all(r == (0.0, False) for r in requests_after_up), "inactive zero torque while FAULT"
     mode2_after_up = [s for s in obs.of(COMMAND, after=t_first_back, before=again.t_edge - 0.2)
