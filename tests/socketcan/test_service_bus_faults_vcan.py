@@ -100,7 +100,6 @@ COMMAND_PERIOD = 0.05
 START_TIMEOUT = 60.0          # two python start-ups on the guest's one CPU
 ENGAGE_TRIES = 6
 STEER_REQUESTS = 20           # active requests that count as "it steers"
-FEW_TICKS = 5                 # ticks a frame may take to act in the guest (see test_service_vcan.py)
 DOWN_S = 1.0
 SLACK = 1.5                   # s, guest scheduling on top of a time bound
 LINK = LinkParams()
