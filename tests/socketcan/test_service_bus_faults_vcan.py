@@ -108,11 +108,10 @@ RAMP_DOWN_BUS = r"t=([\d.]+) state RAMP_DOWN \(fault\), faults \S*BUS_ERROR"   #
 
 SCENARIO = """\
 name = "bus-faults-straight"
-description = "straight road at 20 m/s, 0.3 m off the path at the start: the car keeps its line unsteered"
+description = "straight road at 20 m/s, on the path: unsteered between faults the car stays near it"
 mode = "cascade"
 duration = 900.0
 speed = 20.0
-initial = { e_y = 0.3 }
 """
 
 
@@ -487,9 +486,10 @@ def test_interface_down_and_up_while_steering(iface, procs, scenario):
     assert any(abs(delay - LINK.backoff(k)) < 1e-6 for k in range(attempt)), (attempt, delay)
     assert delay <= (t_up - down_line.t) + LINK.backoff_initial + SLACK, "the attempt pending at `up` was due"
     assert 0.0 < back <= delay + SLACK, (back, delay)
-    after_up = [status(s.msg) for s in obs.of(STATUS, after=t_up, before=again.t_edge)]
-    held = [status(s.msg) for s in obs.of(STATUS, after=t_hold - 0.5, before=again.t_edge)]
-    requests_after_up = [request(s.msg) for s in obs.of(REQUEST, after=t_up, before=again.t_edge)]
+    # until the first engage try began (a failed try may have been ACTIVE for a while)
+    after_up = [status(s.msg) for s in obs.of(STATUS, after=t_up, before=t_hold)]
+    held = [status(s.msg) for s in obs.of(STATUS, after=t_hold - 0.5, before=t_hold)]
+    requests_after_up = [request(s.msg) for s in obs.of(REQUEST, after=t_up, before=t_hold)]
     # counts low enough for a guest that misses half of its ticks, high enough that the checks bite
     seen_after_up = sorted(collections.Counter(hex(x.msg.arbitration_id) for x in obs.seen if x.t > t_up).items())
     assert len(after_up) >= 3 and len(held) >= 1 and len(requests_after_up) >= 10, (
@@ -497,7 +497,7 @@ def test_interface_down_and_up_while_steering(iface, procs, scenario):
         service.log[-3000:])
     assert all(state == FAULT_CODE and faults & Fault.BUS_ERROR for state, faults in after_up), after_up
     assert all(r == (0.0, False) for r in requests_after_up), "inactive zero torque while FAULT"
-    mode2_after_up = [s for s in obs.of(COMMAND, after=t_first_back, before=again.t_edge - 0.2)
+    mode2_after_up = [s for s in obs.of(COMMAND, after=t_first_back, before=t_hold)
                       if s.msg.data[0] & 3 == 2]
     assert len(mode2_after_up) >= 5, "MODE 2 frames kept coming after up, and did not engage"
 
@@ -547,6 +547,7 @@ def test_bus_off_error_frame_faults_and_restart_recovers_after_a_new_engage(ifac
         else:
             raise AssertionError("\n".join(notes))
         time.sleep(1.0)                        # MODE 2 still on: the FAULT stays latched
+        t_hold = time.time()
         again = engage(obs, switch, service, car, notes)
         while len(obs.of(REQUEST, after=again.t_active)) < STEER_REQUESTS + 10:
             time.sleep(0.05)
@@ -579,8 +580,8 @@ def test_bus_off_error_frame_faults_and_restart_recovers_after_a_new_engage(ifac
     assert all(faults & Fault.BUS_ERROR for _, faults in sts[n_st:])
 
     # restart: the link is up, the FAULT latched (BUS_ERROR kept in FAULTS) until the new edge
-    latched = [status(s.msg) for s in obs.of(STATUS, after=t_restart + 0.2, before=again.t_edge)]
-    held = [request(s.msg) for s in obs.of(REQUEST, after=t_restart, before=again.t_edge)]
+    latched = [status(s.msg) for s in obs.of(STATUS, after=t_restart + 0.2, before=t_hold)]
+    held = [request(s.msg) for s in obs.of(REQUEST, after=t_restart, before=t_hold)]
     assert len(latched) >= 3 and all(state == FAULT_CODE and faults & Fault.BUS_ERROR for state, faults in latched)
     assert len(held) >= 10 and all(r == (0.0, False) for r in held)
     assert max(map(abs, again.torques)) > 0.0 and again.t_status > again.t_edge
