@@ -33,6 +33,7 @@ _D = math.pi / 180.0
 _BATCH = 4096
 _ROUND = 1.5 * 2.0 ** 52
 _KMH = 1.0 / 3.6
+_NEVER = 1 << 62     # a step count no run reaches
 
 
 @dataclass(frozen=True)
@@ -180,32 +181,32 @@ class Sensors:
             wanted &= set(store.index)
             self._values, self._times = store.values, store.times
         self.sample = self._into_store if store is not None else self._into_list
-        # steps that sample: those with a wanted role, and step 0 (the first call samples t = 0)
-        visited = [k for k in range(cycle) if k == 0 or any(r in wanted for r in due[k])]
+        def unwanted_draws(steps: range) -> int:
+            return sum(1 for j in steps for role in due[j]
+                       if role not in wanted and (c := params.channel(role)) is not None and c.noise)
+
+        # steps that sample: those with a wanted role; the draws of the others are taken before
+        # the first one's samples (steps before it) and after each one's (up to the next)
+        visited = [k for k in range(cycle) if any(r in wanted for r in due[k])]
         self._table: list[tuple] = [()] * cycle
         self._discard = [0] * cycle
-        gap = [0] * cycle
         for n, k in enumerate(visited):
-            entries, skip = [], 0
+            entries, skip = [], 0 if n else unwanted_draws(range(k))
             for role in due[k]:
                 c = params.channel(role)
-                draws = 1 if c is not None and c.noise else 0
                 if role not in wanted:
-                    skip += draws
+                    skip += 1 if c is not None and c.noise else 0
                     continue
                 entries.append((store.index[role] if store is not None else role, sources[role], c is None, skip,
                                 c.noise if c else 0.0, c.bias if c else 0.0, c.resolution if c else 0.0))
                 skip = 0
-            # the draws of this step's unwanted roles after the last wanted one, and of the steps
-            # up to the next visited one, are discarded after this step's samples
             k_next = visited[n + 1] if n + 1 < len(visited) else cycle
-            self._discard[k] = skip + sum(1 for j in range(k + 1, k_next) for role in due[j]
-                                          if (c := params.channel(role)) is not None and c.noise)
             self._table[k] = tuple(entries)
-            for j in range(k, k_next):
-                gap[j] = k_next - j
+            self._discard[k] = skip + unwanted_draws(range(k + 1, k_next))
+        # from step k, the next one that samples is k + gap[k % cycle] (none: never)
+        self.gap = tuple(next((v - j for v in visited if v > j), visited[0] + cycle - j) if visited else _NEVER
+                         for j in range(cycle))
         self._cycle = cycle
-        self.gap = tuple(gap)       # from step k, the next one that samples is k + gap[k % len(gap)]
         self.reset(seed)
 
     def reset(self, seed: int = 0) -> None:
