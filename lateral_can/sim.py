@@ -24,7 +24,7 @@ from hil.plant import Emulator, EmulatorParams
 from hil.sensors import Truth
 
 from .can.codec import RoleStore
-from .can.signal_map import load_interface
+from .can.signal_map import SignalMap, load_interface
 from .chain import ChainParams
 from .controller import Controller
 from .safety.supervisor import SafetyParams
@@ -61,9 +61,9 @@ _TRACE = ("t", "v", "kappa", "bank", "e_y", "e_psi", "beta", "yaw_rate", "theta"
           "torque_applied", "beta_est", "bank_est", "kappa_est", "dist_est", "dist_true", "valid", "mode")
 
 
-def role_store(signal_map: Path = DEFAULT_MAP) -> RoleStore:
-    """An empty role store with the timeouts of a signal map."""
-    _, smap = load_interface(signal_map)
+def role_store(signal_map: Path | SignalMap = DEFAULT_MAP) -> RoleStore:
+    """An empty role store with the timeouts of a signal map (a path, or the map loaded)."""
+    smap = signal_map if isinstance(signal_map, SignalMap) else load_interface(signal_map)[1]
     return RoleStore({name: role.timeout for name, role in smap.roles.items()})
 
 
@@ -111,9 +111,9 @@ class Recorder:
 def run(spec: Mapping, config: SimConfig = SimConfig()) -> SimResult:
     """Run one scenario (a spec as hil.scenario.load returns it)."""
     scenario = Scenario.from_spec(spec)
-    store = role_store(config.signal_map)
+    _, smap = load_interface(config.signal_map)     # parsed once: the DBC takes about 15 ms
+    store = role_store(smap)
     emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles, store=store)
-    _, smap = load_interface(config.signal_map)
     controller = Controller(store, config.chain, config.safety, {n: r.message for n, r in smap.roles.items()})
     rec = Recorder()
     dt, step, tick, add, clock = config.dt, emu.step, controller.step, rec.add, time.perf_counter
