@@ -213,7 +213,9 @@ def test_outside_client_engages_cansend_disengages_and_sigterm_ends_with_zero_to
     service with an inactive zero-torque request and exit status 0."""
     codec = new_codec()
     with candump(f"{REQUEST:03X}:7FF", f"{COMMAND:03X}:7FF") as dump:
-        car = start_car(spawn_python, vcan, "--no-commands", "--duration", "60")
+        # a straight road (sac-sine-9's): between the engagements nobody steers, and on the curved
+        # SCENARIO the car could leave the camera's range, so that a re-engage was refused (stale path)
+        car = start_car(spawn_python, vcan, "--no-commands", "--duration", "60", "-s", "sac-sine-9")
         service = start_service(spawn_python, vcan)
         wait_for(dump, lambda fs: sum(f.arbitration_id == REQUEST for f in fs) >= 30, 30.0, "requests", car, service)
         switch = Switch(open_bus(), codec)
@@ -227,6 +229,9 @@ def test_outside_client_engages_cansend_disengages_and_sigterm_ends_with_zero_to
                                              and f.data == off), None), 30.0, "the disengage frame", car, service)
         wait_for(dump, lambda fs: sum(f.arbitration_id == REQUEST and not is_active(f) for f in fs[at:]) >= 30,
                  30.0, "30 inactive requests after the disengage frame", car, service)
+        # the driver waits a moment before switching on again: the EPS may still be recovering (0.5 s)
+        # from a request it timed out, and an engage edge it refuses is used up (docs/safety.md)
+        time.sleep(1.0)
         reengage = Switch(open_bus(), codec)
         try:
             wait_for(dump, lambda fs: sum(map(is_active, fs[at:])) >= 30, 30.0, "30 active requests again",
