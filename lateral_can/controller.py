@@ -12,10 +12,11 @@ adaptive laws run only while ACTIVE.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Mapping
+from collections.abc import Collection
 from typing import NamedTuple
 
 from .can.codec import RoleStore
+from .can.signal_map import SignalMap
 from .chain import Chain, ChainInput, ChainOutput, ChainParams, Mode
 from .inputs import InputReader, TickInput
 from .numeric import new_tuple
@@ -30,14 +31,14 @@ class TickResult(NamedTuple):
 
 class Controller:
     def __init__(self, store: RoleStore, chain: ChainParams = ChainParams(), safety: SafetyParams = SafetyParams(),
-                 role_messages: Mapping[str, str] | None = None) -> None:
-        """`role_messages`: role -> the message that carries it (the signal map's)."""
+                 signal_map: SignalMap | None = None) -> None:
+        """`signal_map`: which message carries each role (for the bad-frame check; None: none checked)."""
         self.chain = Chain(chain)
         self.supervisor = Supervisor(safety, chain.vehicle)
         self.reader = InputReader(store)
         self.sent = 0.0          # N m, the last torque sent (stands for the applied torque if the car reports none)
         self._ready = False      # the estimation inputs were fresh at the last tick
-        messages = role_messages or {}
+        messages = {n: r.message for n, r in signal_map.roles.items()} if signal_map is not None else {}
         self._needed = {mode: frozenset(messages[r] for r in self.reader.needed(mode) if r in messages)
                         for mode in Mode}
 

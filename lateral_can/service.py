@@ -60,8 +60,7 @@ class Service:
         self.config = config
         db, smap = load_interface(map_path(config))
         self.codec = Codec(db, smap)
-        self.controller = Controller(self.codec.store, config.chain, config.safety,
-                                     {name: role.message for name, role in smap.roles.items()})
+        self.controller = Controller(self.codec.store, config.chain, config.safety, smap)
         self.chain = self.controller.chain
         self.timer = timer if timer is not None else make_timer(config.controller.timer)
         opener = bus_opener(config.bus, self.codec.can_filters) if bus is None else None

@@ -114,7 +114,7 @@ def run(spec: Mapping, config: SimConfig = SimConfig()) -> SimResult:
     _, smap = load_interface(config.signal_map)     # parsed once: the DBC takes about 15 ms
     store = role_store(smap)
     emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles, store=store)
-    controller = Controller(store, config.chain, config.safety, {n: r.message for n, r in smap.roles.items()})
+    controller = Controller(store, config.chain, config.safety, smap)
     rec = Recorder()
     dt, step, tick, add, clock = config.dt, emu.step, controller.step, rec.add, time.perf_counter
     torque, active, sent_at = 0.0, False, -math.inf

@@ -35,7 +35,7 @@ class Car:
         self.store = role_store()
         _, smap = load_interface(DEFAULT_MAP)
         self.controller = Controller(self.store, safety=safety,
-                                     role_messages={n: r.message for n, r in smap.roles.items()})
+                                     signal_map=smap)
         self.values = dict(yaw_rate=0.0, lat_accel=0.0, speed=20.0, steer_angle=0.0, eps_torque=None,
                            driver_torque=0.0, eps_state=1, path_lat_error=0.3, path_heading_error=0.0,
                            path_curvature=0.0, path_curvature_rate=0.0, path_quality=3, command_mode=0,

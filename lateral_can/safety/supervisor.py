@@ -24,7 +24,7 @@ from ..models.vehicle import VehicleParams
 from ..numeric import new_tuple
 from .engagement import Engagement, State
 from .estimator_health import EstimatorHealth, EstimatorHealthParams
-from .flags import Fault, Limit
+from .flags import Fault
 from .override import DriverOverride, OverrideParams
 from .plausibility import PlausibilityMonitor, PlausibilityParams
 from .torque_gate import TorqueGate, TorqueLimits
