@@ -34,7 +34,9 @@ SCENARIO = "ttc-ramp-0.003"
 REQUEST, COMMAND = 0x2E0, 0x200
 RATE_HZ = 100.0
 COMMAND_PERIOD = 0.050           # LATERAL_COMMAND at 20 Hz
-COMMAND_TIMEOUT = 5 * COMMAND_PERIOD   # the map's default: five periods, then command_mode is stale
+# The outside-client test's map gives LATERAL_COMMAND this timeout (the reference map's is five
+# periods, 0.25 s): starting cansend in the guest after the switch stops can take longer than that.
+COMMAND_TIMEOUT = 2.0
 START_TIMEOUT = 60.0             # two python start-ups on the guest's one CPU
 RUN_S = 12                       # `lateral-can run --duration` of the closed-loop test
 # Ticks a command frame may take to act: python-can's Notifier reads one frame per loop
@@ -206,8 +208,19 @@ class Switch:
         assert not self._thread.is_alive()
 
 
+def long_command_timeout_map(directory: Path) -> Path:
+    """The reference map with LATERAL_COMMAND's timeout at COMMAND_TIMEOUT, written to `directory`."""
+    text = MAP.read_text()
+    text = text.replace('dbc = "lateral_can.dbc"', f'dbc = "{DBC}"')
+    text = text.replace("[messages.LATERAL_COMMAND]\n", f"[messages.LATERAL_COMMAND]\ntimeout = {COMMAND_TIMEOUT}\n")
+    assert f"timeout = {COMMAND_TIMEOUT}" in text and str(DBC) in text
+    path = directory / "long_command_timeout.map.toml"
+    path.write_text(text)
+    return path
+
+
 def test_outside_client_engages_cansend_disengages_and_sigterm_ends_with_zero_torque(vcan, spawn_python, candump,
-                                                                                     open_bus, can_tool):
+                                                                                     open_bus, can_tool, tmp_path):
     """One car (--no-commands) and one service for three checks: the switch engages, cansend's
     disengage frame stops the torque within a few ticks, and after re-engaging, SIGTERM ends the
     service with an inactive zero-torque request and exit status 0."""
@@ -216,7 +229,7 @@ def test_outside_client_engages_cansend_disengages_and_sigterm_ends_with_zero_to
         # a straight road (sac-sine-9's): between the engagements nobody steers, and on the curved
         # SCENARIO the car could leave the camera's range, so that a re-engage was refused (stale path)
         car = start_car(spawn_python, vcan, "--no-commands", "--duration", "60", "-s", "sac-sine-9")
-        service = start_service(spawn_python, vcan)
+        service = start_service(spawn_python, vcan, "--set", f"dbc.map={long_command_timeout_map(tmp_path)}")
         wait_for(dump, lambda fs: sum(f.arbitration_id == REQUEST for f in fs) >= 30, 30.0, "requests", car, service)
         switch = Switch(open_bus(), codec)
         try:
@@ -261,7 +274,8 @@ def test_outside_client_engages_cansend_disengages_and_sigterm_ends_with_zero_to
     to_active = next(i for i, f in enumerate(engaged) if is_active(f))
     engage_rate = (n_on - 1) / (t_last - commands[0].timestamp)
     print(f"\nengage frames: {n_on} at {engage_rate:.1f} Hz; {to_active} inactive request(s) after the first")
-    assert to_active <= FEW_TICKS and all(map(is_active, engaged[to_active:])), "engaged up to the disengage frame"
+    assert to_active <= FEW_TICKS and all(map(is_active, engaged[to_active:])), (
+        f"engaged up to the disengage frame ({t_off - t_last:.3f} s after the last engage frame): {service.stderr()}")
 
     # disengage: the frame, not the command timeout, ends it (the last engage frame is still fresh)
     assert t_off - t_last < COMMAND_TIMEOUT, f"disengage {t_off - t_last:.3f} s after the last engage frame"
