@@ -23,6 +23,7 @@ The runtime controller integrates the update laws with forward Euler over each d
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from ..models.eps import EpsParams
@@ -118,6 +119,18 @@ class AbsSteeringAngleController:
     def reset(self) -> None:
         """Estimates back to the nominal EPS: phi1 = b/J, phi2 = 0, p2 = J."""
         self.phi1_hat, self.phi2_hat, self.p2_hat = self._phi1_0, 0.0, self._p2_0
+
+    def learned_state(self) -> dict[str, float]:
+        """The adapted EPS parameters b/J and J (phi2_hat, the present load torque, is not learned)."""
+        return {"phi1_hat": self.phi1_hat, "p2_hat": self.p2_hat}
+
+    def load_learned_state(self, state: Mapping[str, float]) -> None:
+        """Start from earlier adapted parameters (``learned_state()``), clipped to this controller's bounds."""
+        phi1, p2 = float(state["phi1_hat"]), float(state["p2_hat"])
+        if not isfinite(phi1 + p2):
+            raise ValueError(f"abs_sac learned state must be finite, got phi1_hat={phi1!r}, p2_hat={p2!r}")
+        self.phi1_hat = min(max(phi1, self._phi1_lo), self._phi1_hi)
+        self.p2_hat = min(max(p2, self._p2_lo), self._p2_hi)
 
     def step(self, dt: float, inp: SACInput, adapt: bool = True) -> SACOutput:
         x1, x2, yr, yr_d, yr_dd = inp.theta, inp.obs.rate, inp.theta_des, inp.theta_des_rate, inp.theta_des_acc

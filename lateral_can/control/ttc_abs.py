@@ -30,6 +30,7 @@ feedforward's model is off.  Derivation: docs/derivations/ttc.md.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from ..numeric import new_tuple
@@ -124,6 +125,17 @@ class ABSTracker:
         self.vartheta_hat = min(max(vt, self._vt_lo), self._vt_hi)
         self.p_hat = min(max(p, self._p_lo), self._p_hi)
         self.last_delta = 0.0
+
+    def learned_state(self) -> dict[str, float]:
+        """The adapted plant parameters vartheta = a22 and p = 1/b2 (kappa_hat is the road's, not learned)."""
+        return {"vartheta_hat": self.vartheta_hat, "p_hat": self.p_hat}
+
+    def load_learned_state(self, state: Mapping[str, float]) -> None:
+        """Start from earlier adapted parameters (``learned_state()``), clipped to this tracker's bounds."""
+        vt, p = float(state["vartheta_hat"]), float(state["p_hat"])
+        if not _isfinite(vt + p):
+            raise ValueError(f"abs learned state must be finite, got vartheta_hat={vt!r}, p_hat={p!r}")
+        self.reset(self.kappa_hat, vt, p)
 
     def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput:
         e_y, e_psi, kappa, kappa_rate, v, yaw_rate, beta, _, bank = inp
