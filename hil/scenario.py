@@ -8,10 +8,14 @@ simulator reads the same files):
     steering wheel, angle mode), driver_torque (N m profile at the pinion, load sign),
     initial (plant state overrides, SI), criteria (metric name -> upper bound),
     faults (an array of tables [[faults]]: kind, start, duration, message or role, and the
-    kind's params; hil.faults)
+    kind's params; hil.faults), settings (the controller's configuration the scenario
+    assumes: section -> key -> value as in the service's config file, e.g. a test track's
+    bank allowance; the emulator does not read it, lateral_can.config applies it)
 
 Profiles are those of lateral_can.profiles.  Criteria names are the metrics of
-lateral_can.sim.compute_metrics; a scenario passes when every metric <= its bound.
+lateral_can.sim.compute_metrics; a scenario passes when every metric <= its bound.  A
+scenario without faults or a command profile also needs disengaged_s <= 0 (the chain
+steers from its engagement to the end) unless it sets that bound itself.
 Faults act on the bus (hil.bus_car.BusCar); the in-process simulator has no bus and
 runs a scenario without them.  The shipped fault scenarios are named fault-*.
 """
@@ -31,12 +35,12 @@ from .sensors import ROLES
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 KEYS = frozenset({"name", "description", "mode", "duration", "speed", "curvature", "bank_deg", "angle_deg",
-                  "driver_torque", "initial", "criteria", "faults", "command"})
+                  "driver_torque", "initial", "criteria", "faults", "command", "settings"})
 PROFILE_KEYS = ("speed", "curvature", "bank_deg", "angle_deg", "driver_torque")
 INITIAL_KEYS = frozenset({"beta", "yaw_rate", "e_y", "e_psi", "theta", "rate"})
 METRICS = frozenset({"lat_err_max_m", "lat_err_rms_m", "lat_err_final_m", "steer_err_rms_deg", "steer_err_final_deg",
                      "rise_time_s", "overshoot_pct", "torque_tv_nm_per_s", "bank_err_max_deg", "slip_err_rms_deg",
-                     "curvature_est_err_pct"})
+                     "curvature_est_err_pct", "disengaged_s"})
 MODES = ("angle", "cascade")
 FAULT_PREFIX = "fault-"
 
@@ -87,6 +91,9 @@ def validate(spec: Mapping) -> None:
         raise ValueError(f"scenario {name}: {exc}") from None
     if set(spec.get("initial", {})) - INITIAL_KEYS:
         raise ValueError(f"scenario {name}: initial may set only {sorted(INITIAL_KEYS)}")
+    settings = spec.get("settings", {})
+    if not isinstance(settings, Mapping) or not all(isinstance(t, Mapping) for t in settings.values()):
+        raise ValueError(f"scenario {name}: settings must be tables of keys, [settings.<section>]")
     for metric, bound in dict(spec.get("criteria", {})).items():
         if metric not in METRICS:
             raise ValueError(f"scenario {name}: unknown criterion {metric!r}; metrics: {sorted(METRICS)}")

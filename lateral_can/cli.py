@@ -33,6 +33,7 @@ _REPORT = (
     ("bank_err_max_deg", "bank error max (settled)", "deg"),
     ("slip_err_rms_deg", "side slip error RMS", "deg"),
     ("curvature_est_err_pct", "curvature estimate error", "%"),
+    ("disengaged_s", "not steering after engaging", "s"),
     ("tick_late_p99_ms", "tick lateness p99", "ms"),
     ("missed_ticks", "missed ticks", ""),
     ("tick_work_p50_us", "tick work p50", "us"),
@@ -47,13 +48,16 @@ def _logging(verbose: bool) -> None:
 
 
 def _config(config_path: Path | None, overrides: tuple[str, ...], ttc: str | None = None,
-            sac: str | None = None) -> ServiceConfig:
+            sac: str | None = None, spec: dict | None = None) -> ServiceConfig:
+    """The service configuration; for a scenario (`spec`), its settings under the user's."""
     sets = list(overrides)
     if ttc:
         sets.insert(0, f"controller.ttc={ttc}")
     if sac:
         sets.insert(0, f"controller.sac={sac}")
     try:
+        if spec is not None:
+            return scenarios.service_config(spec, config_path, sets, os.environ)
         return load_config(config_path, sets, environ=os.environ)
     except (ValueError, OSError) as exc:
         raise click.UsageError(str(exc)) from None
@@ -143,7 +147,7 @@ def sim(scenario, ttc, sac, config_path, overrides, seed, json_path, plot_path, 
     if list_only:
         return _list()
     spec = _scenario(scenario)
-    config = _config(config_path, overrides, ttc, sac)
+    config = _config(config_path, overrides, ttc, sac, spec)
     _header(spec, config, "in-process")
     result = run(spec, SimConfig(chain=config.chain, safety=config.safety, dt=config.controller.period, seed=seed))
     _report(result, config, json_path, plot_path, {"seed": seed, "transport": "none"})
@@ -166,7 +170,7 @@ def demo(scenario, ttc, sac, config_path, overrides, seed, json_path, plot_path,
     _logging(False)
     logging.getLogger("lateral_can.service").setLevel(logging.WARNING)
     spec = _scenario(scenario)
-    config = _config(config_path, overrides, ttc, sac)
+    config = _config(config_path, overrides, ttc, sac, spec)
     _header(spec, config, "virtual CAN, " + ("step-locked virtual time" if fast else "real time"))
     with click.progressbar(length=int(spec["duration"] * config.controller.rate_hz), label="  running",
                            file=sys.stderr) as bar:

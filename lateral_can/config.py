@@ -279,8 +279,9 @@ def check_chain(config: ServiceConfig) -> None:
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
-                environ: Mapping[str, str] | None = None, check: bool = True) -> ServiceConfig:
-    """Defaults < the TOML file < the environment (when given) < ``--set`` overrides.
+                environ: Mapping[str, str] | None = None, check: bool = True,
+                settings: Mapping[str, Mapping[str, Any]] | None = None, settings_origin: str = "scenario") -> ServiceConfig:
+    """Defaults < `settings` (a scenario's) < the TOML file < the environment (when given) < ``--set``.
 
     ``check`` builds the chain once (``check_chain``); the LQR baseline takes about 70 ms.
     """
@@ -288,6 +289,9 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
     if path is None:
         path = environ.get(ENV_CONFIG)
     layers: _Layers = {}
+    for section, table in (settings or {}).items():
+        for key, value in table.items():
+            _add(layers, section, key, value, settings_origin)
     if path is not None:
         _file_layer(layers, Path(path))
     for section, key, value, name in env_overrides(environ):

@@ -7,20 +7,31 @@ its validation are hil/scenario.py's.  Here a spec becomes profiles for the metr
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from hil import scenario as files
 
+from .config import ServiceConfig, load_config
 from .profiles import ProfileFn, profile
 
 names = files.names
+# A nominal scenario (no faults, no command profile) steers from its engagement to its end.
+STEERS_THROUGHOUT = {"disengaged_s": 0.0}
 
 
 def load(name_or_path: str | Path) -> dict:
     """A shipped scenario by name, or a TOML file by path (ValueError naming the problem)."""
     return files.load(name_or_path)
+
+
+def service_config(spec: Mapping, path: str | Path | None = None, overrides: Iterable[str] = (),
+                   environ: Mapping[str, str] | None = None) -> ServiceConfig:
+    """The configuration to run `spec` with: its settings, then the user's file, environment and
+    ``--set`` over them (config.load_config; ValueError naming the key)."""
+    return load_config(path, overrides, environ, settings=spec.get("settings"),
+                       settings_origin=f"scenario {spec.get('name', 'unnamed')} settings")
 
 
 def _scaled(fn: ProfileFn, k: float) -> ProfileFn:
@@ -55,6 +66,7 @@ class Scenario:
             angle=_scaled(profile(spec["angle_deg"]), deg) if "angle_deg" in spec else None,
             driver_torque=profile(spec.get("driver_torque", 0.0)),
             initial={k: float(v) for k, v in dict(spec.get("initial", {})).items()},
-            criteria={str(k): float(v) for k, v in dict(spec.get("criteria", {})).items()},
+            criteria={**({} if "faults" in spec or "command" in spec else STEERS_THROUGHOUT),
+                      **{str(k): float(v) for k, v in dict(spec.get("criteria", {})).items()}},
             description=str(spec.get("description", "")),
         )

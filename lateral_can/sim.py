@@ -131,12 +131,15 @@ def run(spec: Mapping, config: SimConfig = SimConfig()) -> SimResult:
 
 def metrics_from_car_log(spec: Mapping, log: list[tuple], dt: float = 0.01) -> dict[str, float]:
     """Metrics from what the emulated car saw (BusCar.log): its truth, the torque requests and
-    the controller's status frames.  The reference angle is not on the bus: the steering error
+    the controller's status frames, over the scenario's duration (the service's stop frame after it
+    is not the scenario's).  The reference angle is not on the bus: the steering error
     is taken against the scenario's angle request (angle mode only)."""
     scenario = Scenario.from_spec(spec)
     deg = math.pi / 180.0
     rows: dict[str, list[float]] = {k: [] for k in _TRACE}
     for t, x, (torque, active, _), status in log:
+        if t >= scenario.duration - 1e-9:
+            break
         target = scenario.angle(t)[0] if scenario.angle is not None else math.nan
         for key, value in (("t", t), ("v", x.v), ("kappa", x.kappa), ("bank", x.bank), ("e_y", x.e_y),
                            ("e_psi", x.e_psi), ("beta", x.beta), ("yaw_rate", x.yaw_rate), ("theta", x.theta),
@@ -146,7 +149,7 @@ def metrics_from_car_log(spec: Mapping, log: list[tuple], dt: float = 0.01) -> d
                            ("bank_est", status.get("BANK_ANGLE", math.nan) * deg),
                            ("kappa_est", status.get("CURVATURE_EST", math.nan) if scenario.mode == "cascade" else math.nan),
                            ("dist_est", math.nan), ("dist_true", x.aligning + x.driver_torque),
-                           ("valid", float(active)), ("mode", float(x.mode))):
+                           ("valid", float(active)), ("mode", float(x.mode) if active else 0.0)):
             rows[key].append(value)
     trace = {k: np.asarray(v) for k, v in rows.items()}
     metrics = compute_metrics(scenario, trace, dt, np.full(1, math.nan))
@@ -179,6 +182,12 @@ def _settled_mask(signal: np.ndarray, t: np.ndarray, hold: float) -> np.ndarray:
     return (t - last_change) >= hold
 
 
+def _disengaged(mode: np.ndarray, dt: float) -> float:
+    """s the chain did not steer (mode OFF) after it first engaged (0 if it never did)."""
+    on = np.flatnonzero(mode != 0)
+    return float(np.count_nonzero(mode[on[0]:] == 0) * dt) if on.size else 0.0
+
+
 def _nan_rms(x: np.ndarray) -> float:
     """RMS over the ticks where the controller ran (the reference is NaN while off)."""
     x = x[np.isfinite(x)]
@@ -197,6 +206,7 @@ def compute_metrics(scenario: Scenario, tr: dict[str, np.ndarray], dt: float, wo
         "steer_err_rms_deg": _nan_rms(tr["theta"] - tr["theta_des"]) * DEG,
         "torque_tv_nm_per_s": float(np.sum(np.abs(np.diff(tr["torque"]))) / (t[-1] - t[0] + dt)),
         "slip_err_rms_deg": _nan_rms(tr["beta_est"] - tr["beta"]) * DEG,
+        "disengaged_s": _disengaged(tr["mode"], dt),
         "ticks": float(len(t)),
         "missed_ticks": 0.0,
         "tick_work_p99_us": float(np.percentile(work, 99) * 1e6),

@@ -54,7 +54,7 @@ class LoopResult(NamedTuple):
 
 
 _TRACE = ("t", "v", "kappa", "bank", "e_y", "e_psi", "beta", "yaw_rate", "theta", "theta_des", "torque",
-          "torque_applied", "beta_est", "bank_est", "kappa_est", "dist_est", "dist_true", "valid")
+          "torque_applied", "beta_est", "bank_est", "kappa_est", "dist_est", "dist_true", "valid", "mode")
 
 
 def run(spec, config: SimConfig = SimConfig()) -> LoopResult:
@@ -103,7 +103,7 @@ def run(spec, config: SimConfig = SimConfig()) -> LoopResult:
                            ("theta_des", res.theta_des), ("torque", torque), ("torque_applied", x.torque),
                            ("beta_est", res.beta), ("bank_est", res.bank_angle), ("kappa_est", res.kappa_est),
                            ("dist_est", res.disturbance), ("dist_true", out.aligning_torque + driver),
-                           ("valid", float(res.valid))):
+                           ("valid", float(res.valid)), ("mode", float(res.mode))):
             rows[key].append(value)
         for _ in range(config.substeps):
             x = plant.step(x, torque, road, h)

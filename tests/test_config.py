@@ -157,3 +157,15 @@ def test_file_and_environment_errors_name_their_origin(tmp_path):
         load_config(environ={"LATERAL_CAN_VEHICLE_MASS": "abc"})
     with pytest.raises(ValueError, match="LATERAL_CAN_EKF_QQ: unknown key ekf.qq"):
         load_config(environ={"LATERAL_CAN_EKF_QQ": "1"})
+
+
+def test_a_scenarios_settings_sit_under_the_file_the_environment_and_set(tmp_path):
+    settings = {"plausibility": {"bank_accel": 6.3}, "vehicle": {"mass": 1700.0}}
+    config = load_config(settings=settings, check=False)
+    assert config.safety.plausibility.bank_accel == 6.3 and config.chain.vehicle.mass == 1700.0
+    path = tmp_path / "c.toml"
+    path.write_text("[vehicle]\nmass = 1800\n")
+    config = load_config(path, ["plausibility.bank_accel=2.0"], check=False, settings=settings)
+    assert config.safety.plausibility.bank_accel == 2.0 and config.chain.vehicle.mass == 1800.0
+    with pytest.raises(ValueError, match="scenario x settings.*bank_acel"):
+        load_config(settings={"plausibility": {"bank_acel": 6.3}}, settings_origin="scenario x settings", check=False)

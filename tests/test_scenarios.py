@@ -12,12 +12,13 @@ import pytest
 
 from lateral_can.config import default_config
 from lateral_can.demo import run_demo
-from lateral_can.scenarios import load, names
+from lateral_can.scenarios import load, names, service_config
 from lateral_can.sim import SimConfig, failed_criteria, run
 
 
 def demo(name, seed=0):
-    return asyncio.run(run_demo(load(name), default_config(), fast=True, seed=seed))
+    spec = load(name)
+    return asyncio.run(run_demo(spec, service_config(spec), fast=True, seed=seed))
 
 
 @pytest.mark.parametrize("name", names())

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from lateral_can.inputs import InputReader
-from lateral_can.scenarios import load
-from lateral_can.sim import READ_ROLES, Recorder, SimConfig, role_store, run
+from lateral_can.scenarios import load, service_config
+from lateral_can.sim import READ_ROLES, Recorder, SimConfig, failed_criteria, role_store, run
 
 
 class _Recording(dict):
@@ -78,3 +78,22 @@ def test_recorder_columns():
     for key, column in zip(_TRACE, np.asarray(want, dtype=float).T):
         assert tr[key].tobytes() == column.tobytes(), key
     assert set(tr["mode"]) == {0.0, 2.0} and np.isnan(tr["theta_des"]).any() and np.isfinite(tr["theta_des"]).any()
+
+
+def test_a_nominal_scenario_fails_when_the_controller_stops_steering():
+    """bank-lanes on the public-road plausibility allowance (1.5 m/s^2, about 9 deg): at 38 deg and
+    40 m/s the accelerometer reads about 0 in the curve while v * yaw rate is 6 m/s^2, the 2-of-3
+    vote flags it, the supervisor hands over and the car leaves the lane (14.5 m).  Its criteria
+    used to be the estimates' only, so it passed; the implicit disengaged_s <= 0 of a nominal
+    scenario and its lat_err_max_m catch it.  With the scenario's settings (a test track's
+    bank_accel = 6.3 m/s^2) it steers throughout: measured 0.156 m off at most."""
+    spec = load("bank-lanes")
+    assert spec["settings"] == {"plausibility": {"bank_accel": 6.3}}
+    road = run(spec, SimConfig())
+    assert road.metrics["disengaged_s"] >= 60.0 and road.metrics["lat_err_max_m"] > 5.0
+    assert {f.split(" ")[0] for f in failed_criteria(road)} == {"disengaged_s", "lat_err_max_m"}
+    config = service_config(spec)
+    track = run(spec, SimConfig(chain=config.chain, safety=config.safety))
+    assert config.safety.plausibility.bank_accel == 6.3
+    assert track.metrics["disengaged_s"] == 0.0 and track.metrics["lat_err_max_m"] <= 0.2
+    assert not failed_criteria(track)
