@@ -21,7 +21,8 @@ ids and the multiplexer's value table, as cantools decodes them) are in
 multiplexer, counter and checksum must be unsigned raw integers outside any page;
 outputs cannot be multiplexed, and container messages are not supported.
 
-SI value of a role = factor * to_si(unit) * (sum of the DBC's physical values).
+SI value of a role = factor * to_si(unit) * (sum of the DBC's physical values), times
+``wheel_radius`` (m) for a speed role read from wheel angular speeds (rad/s, deg/s, rpm).
 """
 
 from __future__ import annotations
@@ -85,6 +86,7 @@ UNITS: Mapping[str, Unit] = MappingProxyType({u.name: u for u in (
     Unit("m", "length", 1.0),
     Unit("1/m", "curvature", 1.0),
     Unit("1/(m*s)", "curvature rate", 1.0),
+    Unit("rpm", "angular rate", math.pi / 30.0),
     Unit("raw", None, 1.0),
     Unit("none", None, 1.0),
 )})
@@ -92,7 +94,7 @@ UNITS: Mapping[str, Unit] = MappingProxyType({u.name: u for u in (
 # How DBCs spell units (lower-cased, spaces kept) -> the canonical name above.
 _DBC_UNIT_SPELLINGS = {
     "deg": "deg", "°": "deg", "degree": "deg", "degrees": "deg", "rad": "rad",
-    "deg/s": "deg/s", "°/s": "deg/s", "deg/sec": "deg/s", "rad/s": "rad/s",
+    "deg/s": "deg/s", "°/s": "deg/s", "deg/sec": "deg/s", "rad/s": "rad/s", "rpm": "rpm", "1/min": "rpm",
     "km/h": "km/h", "kph": "km/h", "kmh": "km/h", "m/s": "m/s", "mph": "mph",
     "m/s^2": "m/s^2", "m/s2": "m/s^2", "m/s²": "m/s^2", "m/s/s": "m/s^2", "g": "g",
     "n m": "N*m", "nm": "N*m", "n*m": "N*m", "n.m": "N*m", "n·m": "N*m",
@@ -155,6 +157,7 @@ class RoleSpec:
     values: Mapping[int, int] | None = None  # enum translation, car code -> our code
     default: int | None = None   # code for car codes not in `values` (None: reject them)
     multiplexer_ids: tuple[int, ...] | None = None  # pages it is read from (None: every frame)
+    wheel_radius: float | None = None  # m: a speed role read from a wheel's angular speed (scale includes it)
 
 
 @dataclass(frozen=True)
@@ -338,7 +341,7 @@ def _byte_slot(sig: Signal) -> tuple[int, int] | None:
 
 _MAP_KEYS = ("name", "dbc", "dbc_strict", "description")
 _MESSAGE_KEYS = ("counter", "checksum", "checksum_algorithm", "dlc", "period", "timeout", "constants")
-_ROLE_KEYS = ("signal", "unit", "factor", "timeout", "range", "values", "default", "multiplexer_ids")
+_ROLE_KEYS = ("signal", "unit", "factor", "timeout", "range", "values", "default", "multiplexer_ids", "wheel_radius")
 _OUTPUT_KEYS = ("signal", "unit", "factor", "range")
 
 
@@ -435,7 +438,13 @@ def parse_signal_map(data: Mapping[str, Any], db: Database, source: str = "",
                 raise c.fail(f"{key}.signal", f"{msg.name}.{s.name} is the multiplexer; bind the signals under it")
         pages = _role_pages(c, mspec, [s for _, s in resolved], spec, key)
         quantity = INPUT_ROLES[role]
-        unit = c.unit(spec.get("unit", "none" if quantity == ENUM else None), f"{key}.unit", quantity, resolved)
+        radius = None
+        if "wheel_radius" in spec:      # a wheel's angular speed times its rolling radius: m/s
+            if quantity != "speed":
+                raise c.fail(f"{key}.wheel_radius", "only for speed roles (speed, wheel_speed_*)")
+            radius = c.number(spec["wheel_radius"], f"{key}.wheel_radius", positive=True)
+        unit = c.unit(spec.get("unit", "none" if quantity == ENUM else None), f"{key}.unit",
+                      "angular rate" if radius is not None else quantity, resolved)
         factor = c.number(spec.get("factor", 1.0), f"{key}.factor", nonzero=True)
         values = default = None
         if quantity == ENUM:
@@ -467,7 +476,8 @@ def parse_signal_map(data: Mapping[str, Any], db: Database, source: str = "",
             raise c.fail(f"{key}.timeout", f"required: {msg.name} has no cycle time in the DBC and no "
                                            f"messages.{msg.name}.period or .timeout")
         roles[role] = RoleSpec(role, msg.name, tuple(s.name for _, s in resolved), unit.name, factor,
-                               factor * unit.to_si, timeout, rng, values, default, pages)
+                               factor * unit.to_si * (radius if radius is not None else 1.0), timeout, rng, values,
+                               default, pages, radius)
 
     for mname in output_messages:
         if mname not in messages:
