@@ -10,6 +10,7 @@ Sections and what they build:
     [ttc] [sac]   the parameter class of the chosen controller (chain.TTCS / chain.SACS)
     [supervisor] [torque_gate] [override] [plausibility] [estimator_health]
                   the safety layer: the SafetyParams field of that name
+    [state]       lateral_can.persistence.StateParams: where learned state is kept, how often saved
 
 Every key maps onto a frozen dataclass field by name.  A value is checked against the
 field's type (an int is accepted for a float; a TOML array for a tuple), then the
@@ -40,11 +41,13 @@ from typing import Any, Iterable, Mapping
 
 from .can.bus import BusParams, LinkParams
 from .chain import SACS, TTCS, Chain, ChainParams
+from .persistence import StateParams
 from .safety.supervisor import SafetyParams
 from .scheduler import TIMERS
 
 ENV_PREFIX = "LATERAL_CAN_"
 ENV_CONFIG = "LATERAL_CAN_CONFIG"
+SYSTEM_CONFIG = Path("/etc/lateral-can/config.toml")   # the service's file when none is named
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
 
 
@@ -86,6 +89,7 @@ class ServiceConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     chain: ChainParams = field(default_factory=ChainParams)
     safety: SafetyParams = field(default_factory=SafetyParams)
+    state: StateParams = field(default_factory=StateParams)
 
 
 _SHELL_SECTIONS: dict[str, type] = {"bus": BusParams, "link": LinkParams, "dbc": DbcConfig,
@@ -98,7 +102,7 @@ _CHAIN_SECTIONS: dict[str, type] = {
 # SafetyParams fields: each is a section of the same name
 _SAFETY_SECTIONS: dict[str, type] = {f.name: typing.get_type_hints(SafetyParams)[f.name]
                                      for f in dataclasses.fields(SafetyParams)}
-SECTIONS: tuple[str, ...] = (*_SHELL_SECTIONS, *_CHAIN_SECTIONS, "ttc", "sac", *_SAFETY_SECTIONS)
+SECTIONS: tuple[str, ...] = (*_SHELL_SECTIONS, *_CHAIN_SECTIONS, "ttc", "sac", *_SAFETY_SECTIONS, "state")
 _DBC_PATH_KEYS = ("map", "path")
 
 # section -> key -> (value, where it came from)
@@ -263,7 +267,8 @@ def build_config(layers: _Layers) -> ServiceConfig:
     sac = _build("sac", SACS[controller.sac][1], layers.get("sac", {}), f" for controller.sac = {controller.sac!r}")
     chain = ChainParams(ttc=controller.ttc, sac=controller.sac, ttc_params=ttc, sac_params=sac, **sections)
     safety = SafetyParams(**{name: _build(name, cls, layers.get(name, {})) for name, cls in _SAFETY_SECTIONS.items()})
-    return ServiceConfig(controller=controller, chain=chain, safety=safety, **shell)
+    state = _build("state", StateParams, layers.get("state", {}))
+    return ServiceConfig(controller=controller, chain=chain, safety=safety, state=state, **shell)
 
 
 def check_chain(config: ServiceConfig) -> None:
@@ -305,6 +310,17 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
     return config
 
 
+def service_config_path(path: str | Path | None, environ: Mapping[str, str],
+                        system: Path = SYSTEM_CONFIG) -> Path | None:
+    """The service's file: ``path`` (--config), else $LATERAL_CAN_CONFIG, else ``system`` when it
+    exists, else None (the defaults)."""
+    if path is not None:
+        return Path(path)
+    if environ.get(ENV_CONFIG):
+        return Path(environ[ENV_CONFIG])
+    return system if system.is_file() else None
+
+
 def default_config(ttc: str | None = None, sac: str | None = None) -> ServiceConfig:
     """The defaults, with the chosen controllers' parameter classes filled in."""
     layers: _Layers = {"controller": {}}
@@ -325,6 +341,7 @@ def config_sections(config: ServiceConfig) -> dict[str, Any]:
     out["ttc"] = chain.ttc_params or TTCS[chain.ttc][1]()
     out["sac"] = chain.sac_params or SACS[chain.sac][1]()
     out.update({name: getattr(config.safety, name) for name in _SAFETY_SECTIONS})
+    out["state"] = config.state
     return out
 
 
