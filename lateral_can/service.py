@@ -13,6 +13,10 @@ reader, no thread), or, for step-locked runs on a ManualClock (demo --fast, test
 draining the bus at each tick (`poll=True`), so the order of events depends on virtual
 time only.  The link survives bus errors (lateral_can.can.link): while it is not up
 nothing is sent, the supervisor faults (Fault.BUS_ERROR), and it reconnects with backoff.
+
+A `lifecycle` (lateral_can.lifecycle: systemd notifications, watchdog, SIGHUP reload,
+learned state) is called before the first tick, after every tick (outside the timed work),
+when the loop ends (before the final frame) and after the final frame.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import can
 
@@ -36,6 +40,9 @@ from .safety.engagement import State
 from .safety_report import SafetyReport
 from .scheduler import PeriodicScheduler, Tick, Timer, make_timer
 from .tick_stats import TickStats
+
+if TYPE_CHECKING:
+    from .lifecycle import Lifecycle
 
 log = logging.getLogger("lateral_can.service")
 
@@ -56,7 +63,8 @@ def map_path(config: ServiceConfig) -> Path:
 class Service:
     def __init__(self, config: ServiceConfig, bus: can.BusABC | None = None, timer: Timer | None = None,
                  poll: bool = False, status_every: int = 5, summary_every: float = 5.0,
-                 on_tick: Callable[[Tick, TickResult], None] | None = None) -> None:
+                 on_tick: Callable[[Tick, TickResult], None] | None = None,
+                 lifecycle: Lifecycle | None = None) -> None:
         self.config = config
         db, smap = load_interface(map_path(config))
         self.codec = Codec(db, smap)
@@ -74,6 +82,7 @@ class Service:
         self.status_every = status_every
         self.summary_every = summary_every
         self.on_tick = on_tick
+        self.lifecycle = lifecycle
         self.last: TickResult | None = None
         self._last_index = -1
         self._faulted: tuple[str, ...] = ()
@@ -138,6 +147,9 @@ class Service:
             self.link.start(asyncio.get_running_loop())
         scheduler = PeriodicScheduler(self.period, self.timer)
         next_summary = None
+        lifecycle = self.lifecycle
+        if lifecycle is not None:
+            lifecycle.start(self)
         log.info("running: %s + %s at %g Hz, interface %s", self.config.chain.ttc, self.config.chain.sac,
                  1.0 / self.period, map_path(self.config).name)
         try:
@@ -150,15 +162,21 @@ class Service:
                 self.stats.record(tick.lateness, time.perf_counter() - t_work, tick.missed)
                 if self.on_tick is not None:          # observers (demo's recorder) outside the timed work
                     self.on_tick(tick, out)
+                if lifecycle is not None:
+                    lifecycle.after_tick(self, tick, out)
                 if next_summary is None:
                     next_summary = tick.wakeup + self.summary_every
                 elif tick.wakeup >= next_summary:
                     next_summary += self.summary_every
                     log.info("ticks: %s; %s", self.stats.interval().format(), self.report.format())
         finally:
+            if lifecycle is not None:
+                lifecycle.stopping(self)
             off = self.codec.encode_torque(0.0, False, self.timer.time())
             if off is not None:
                 self.link.send(off.frame)
+            if lifecycle is not None:
+                await lifecycle.finish(self)
             log.info("total: %s; %s", self.stats.total().format(), self.report.format())
 
     def close(self) -> None:
