@@ -16,7 +16,7 @@ import click
 
 from . import __version__, scenarios
 from .chain import SACS, TTCS
-from .config import ServiceConfig, load_config, render_config
+from .config import ServiceConfig, load_config, render_config, service_config_path
 
 DEFAULT_SCENARIO = "ttc-ramp-0.003"
 DEFAULT_PLOT = Path("lateral-can-demo.png")
@@ -42,9 +42,10 @@ _REPORT = (
 
 
 def _logging(verbose: bool) -> None:
-    """Plain lines on stderr, as journald keeps them (no colour)."""
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
+    """Lines on stderr as a terminal, a pipe or journald keeps them (lateral_can.logs; no colour)."""
+    from .logs import configure
+
+    configure(verbose)
 
 
 def _config(config_path: Path | None, overrides: tuple[str, ...], ttc: str | None = None,
@@ -187,17 +188,27 @@ def demo(scenario, ttc, sac, config_path, overrides, seed, json_path, plot_path,
 @click.option("--duration", type=float, help="Stop after this many seconds (default: until SIGINT/SIGTERM).")
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging.")
 def run(config_path, overrides, interface, channel, duration, verbose) -> None:
-    """The service: read the car's sensors from CAN, run the chain at 100 Hz, send torque requests."""
+    """The service: read the car's sensors from CAN, run the chain at 100 Hz, send torque requests.
+
+    The configuration is --config, else $LATERAL_CAN_CONFIG, else /etc/lateral-can/config.toml
+    when it exists.  Under systemd (docs/deployment.md): READY/STATUS/WATCHDOG/STOPPING
+    notifications, learned state in $STATE_DIRECTORY; SIGHUP reloads the controllers' gains."""
+    from .lifecycle import Lifecycle
     from .service import Service
 
     _logging(verbose)
-    config = _config(config_path, overrides)
-    config = _with_bus(config, interface, channel)
+    path = service_config_path(config_path, os.environ)
+    config = _with_bus(_config(path, overrides), interface, channel)
+
+    def reload() -> ServiceConfig:
+        return _with_bus(load_config(path, overrides, environ=os.environ), interface, channel)
+
+    lifecycle = Lifecycle.from_env(config, os.environ, reload)
     try:
-        service = Service(config)
+        service = Service(config, lifecycle=lifecycle)
     except Exception as exc:  # a bus that does not open: a clear message, not a trace
         raise click.ClickException(f"cannot start: {exc}") from None
-    asyncio.run(_until_signal(lambda stop: service.run(duration, stop)))
+    asyncio.run(_until_signal(lambda stop: service.run(duration, stop), on_hup=lifecycle.request_reload))
     service.close()
 
 
@@ -258,7 +269,7 @@ def emulate(scenario, interface, channel, seed, duration, commands, json_path, l
 @set_option
 def config_cmd(print_defaults, config_path, overrides) -> None:
     """Check a configuration (every key validated), or print the defaults."""
-    config = _config(config_path, overrides)
+    config = _config(service_config_path(config_path, os.environ), overrides)
     click.echo(render_config(None if print_defaults else config), nl=False)
 
 
@@ -269,12 +280,34 @@ def _with_bus(config: ServiceConfig, interface: str | None, channel: str | None)
     return dataclasses.replace(config, bus=bus)
 
 
-async def _until_signal(body) -> None:
-    """Run body(stop_event); SIGINT and SIGTERM set the event, so the body ends cleanly."""
+@main.command("systemd-unit")
+@click.option("--exec", "exec_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="The lateral-can for ExecStart= (default: the one running this command).")
+@click.option("--network", is_flag=True, help="Print the systemd-networkd example for can0 (500 kbit/s) instead.")
+def systemd_unit(exec_path, network) -> None:
+    """Print the systemd unit (or the can0 .network example); see docs/deployment.md."""
+    from importlib.resources import files
+
+    deploy = files("lateral_can") / "deploy"
+    if network:
+        click.echo((deploy / "80-can0.network").read_text(), nl=False)
+        return
+    if exec_path is None and Path(sys.argv[0]).name == "lateral-can":
+        exec_path = Path(os.path.abspath(sys.argv[0]))
+    unit = (deploy / "lateral-can.service").read_text()
+    if exec_path is not None:
+        unit = unit.replace("ExecStart=/usr/local/bin/lateral-can ", f"ExecStart={exec_path} ")
+    click.echo(unit, nl=False)
+
+
+async def _until_signal(body, on_hup=None) -> None:
+    """Run body(stop_event); SIGINT and SIGTERM set the event, so the body ends cleanly; SIGHUP calls on_hup."""
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    if on_hup is not None:
+        loop.add_signal_handler(signal.SIGHUP, on_hup)
     await body(stop)
 
 
