@@ -273,6 +273,86 @@ def config_cmd(print_defaults, config_path, overrides) -> None:
     click.echo(render_config(None if print_defaults else config), nl=False)
 
 
+@main.command()
+@click.argument("log_path", metavar="LOG", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--map", "map_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Signal map TOML (default: the config's dbc.map, else dbc/lateral_can.map.toml).")
+@click.option("--dbc", "dbc_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="DBC file (default: the one the map names).")
+@click.option("--mode", type=click.Choice(["estimate", "shadow"]), default="estimate", show_default=True,
+              help="estimate: estimation only; shadow: the chain as if engaged, beside what the car did.")
+@click.option("--engage", type=click.Choice(["angle", "cascade", "log"]), default="angle", show_default=True,
+              help="shadow: the mode to engage in (log: the log's own command roles).")
+@click.option("--channel", "channels", multiple=True, metavar="NAME",
+              help="Replay only this channel of a multi-bus log (repeatable; default: all).")
+@click.option("--csv", "csv_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Trace CSV, one row per tick (default: LOG's name + .replay.csv in the current directory).")
+@click.option("--no-csv", is_flag=True, help="Do not write the CSV.")
+@click.option("--parquet", "parquet_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="The trace as Parquet too (needs pyarrow).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the summary to this JSON file.")
+@click.option("--plot", "plot_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="PNG of the signals, estimates and flags (needs matplotlib: pip install 'lateral-can[plot]').")
+@ttc_option
+@sac_option
+@config_option
+@set_option
+def replay(log_path, map_path, dbc_path, mode, engage, channels, csv_path, no_csv, parquet_path, json_path, plot_path,
+           ttc, sac, config_path, overrides) -> None:
+    """Replay a recorded log (candump -L .log, or any format python-can reads: .asc .blf .csv
+    .trc .mf4) through the service's own tick on the log's time; prints a summary."""
+    from .can.logs import Log, LogError
+    from .can.signal_map import SignalMapError
+    from .replay import Replay, ReplayParams, load
+    from .replay_report import format_summary, log_summary, plot, write_csv, write_json, write_parquet
+    from .service import map_path as config_map_path
+
+    config = _config(config_path, overrides, ttc, sac)
+    the_map = map_path or config_map_path(config)
+    try:
+        db, smap = load(the_map, dbc_path or config.dbc.path)
+    except (SignalMapError, OSError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--map / --dbc") from None
+    try:
+        rp = Replay(db, smap, ReplayParams(mode, engage, config.controller.period, config.chain, config.safety))
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--engage") from None
+    if parquet_path:
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            raise click.BadParameter("Parquet output needs pyarrow: pip install pyarrow", param_hint="--parquet") from None
+    try:
+        log = Log(log_path, channels or None, rp.ids)
+        if sys.stderr.isatty() and log.format == ".log":    # python-can's readers do not tell their position
+            with click.progressbar(length=log.size, label="replaying", file=sys.stderr) as bar:
+                log.progress = bar.update
+                result = rp.run(log)
+        else:
+            result = rp.run(log)
+        log.check_channels()
+    except LogError as exc:
+        raise click.BadParameter(str(exc), param_hint="--channel" if "channel" in str(exc) else "LOG") from None
+    summary = {"log": log_summary(log), **result.summary}
+    click.echo(format_summary(summary))
+    if not no_csv:
+        csv_path = csv_path or Path(log_path.name + ".replay.csv")
+        write_csv(result.trace, csv_path)
+        click.echo(f"  trace: {csv_path}")
+    if parquet_path:
+        write_parquet(result.trace, parquet_path)
+        click.echo(f"  trace: {parquet_path}")
+    if json_path:
+        write_json(summary, json_path)
+    if plot_path:
+        try:
+            plot(result.trace, summary, plot_path)
+        except ImportError:
+            raise click.ClickException("plotting needs matplotlib: pip install 'lateral-can[plot]'") from None
+        click.echo(f"  plot: {plot_path}")
+
+
 def _with_bus(config: ServiceConfig, interface: str | None, channel: str | None) -> ServiceConfig:
     bus = config.bus
     if interface or channel:
