@@ -34,15 +34,17 @@ from __future__ import annotations
 
 import math
 import struct
+import tomllib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 from cantools.database.can import Database
 
 from .can.codec import FRAME_REASONS, VALUE_REASONS, Codec, RoleStore
-from .can.signal_map import SignalMap
+from .can.signal_map import SignalMap, SignalMapError, load_database, load_interface, load_signal_map
 from .chain import ChainParams, Mode
 from .controller import Controller, TickResult
 from .safety.engagement import State
@@ -50,7 +52,8 @@ from .safety.flags import Fault
 from .safety.plausibility import ROLES as PLAUSIBILITY_ROLES
 from .safety.supervisor import SafetyParams
 
-__all__ = ["ENGAGE", "ESTIMATE", "MODES", "Replay", "ReplayParams", "ReplayResult", "SHADOW", "TIME_RESOLUTION"]
+__all__ = ["ENGAGE", "ESTIMATE", "MODES", "Replay", "ReplayParams", "ReplayResult", "SHADOW", "TIME_RESOLUTION",
+           "load"]
 
 ESTIMATE, SHADOW = "estimate", "shadow"
 MODES = (ESTIMATE, SHADOW)
@@ -83,8 +86,25 @@ class ReplayParams:
 
 
 class ReplayResult(NamedTuple):
-    trace: dict[str, np.ndarray]    # one row per tick: t (s from t0), every role (SI, NaN while stale), estimates, flags
+    trace: dict[str, np.ndarray]    # one row per tick: t (k*dt, s from t0), every role (SI, NaN while stale), estimates, flags
     summary: dict[str, Any]         # counts, rates, statistics (JSON-ready)
+
+
+def load(map_path: str | Path, dbc_path: str | Path | None = None) -> tuple[Database, SignalMap]:
+    """The map and its DBC, or the map checked against another DBC (``--dbc``; loaded with the
+    map's ``dbc_strict``).  SignalMapError naming the file otherwise."""
+    if dbc_path is None:
+        return load_interface(map_path)
+    try:
+        with open(map_path, "rb") as f:
+            meta = tomllib.load(f).get("map", {})
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise SignalMapError(f"{map_path}: {exc}") from None
+    try:
+        db = load_database(dbc_path, strict=meta.get("dbc_strict", True) is not False)
+    except Exception as exc:  # cantools raises several kinds for a DBC it cannot parse
+        raise SignalMapError(f"{dbc_path}: cannot load the DBC: {exc}") from None
+    return db, load_signal_map(map_path, db)
 
 
 class _Recorded:
@@ -144,6 +164,7 @@ class Replay:
         self._columns = ("t", *self.roles, *_ESTIMATES, *_SAFETY, *(_SHADOW if self.shadow else ()))
         self._row = struct.Struct(f"{len(self._columns)}d")
         self._packed = bytearray()
+        self._n = 0                  # ticks recorded
         self._command = float(self.engage or 0)  # the switch played in shadow mode: off at the first tick
         self._steer = store.index.get("steer_angle", -1)
         self.ticks = 0
@@ -224,7 +245,7 @@ class Replay:
         curvature = ekf.yaw_rate / v if ekf.valid and v >= MIN_CURVATURE_SPEED else _NAN
         # the supervisor's own verdict of this tick (Supervisor.before stored it in its monitor)
         verdict = self.controller.supervisor.plausibility._result
-        row = [t - self.t0, *roles,
+        row = [self._n * self.params.dt, *roles,
                out.beta, out.bank_angle, ekf.yaw_rate, v, curvature, out.disturbance,
                float(r.inp.estimation_ready), float(ekf.valid), float(s.state), float(s.faults), float(s.limits),
                float(verdict.mask)]
@@ -233,6 +254,7 @@ class Replay:
             row += [self._command if self.engage is not None else float(r.inp.requested), float(out.mode),
                     s.request, s.torque, float(s.active), out.theta_des, out.delta_des, out.kappa_est, *rec]
         self._packed += self._row.pack(*row)
+        self._n += 1
 
     # ---- results
 
