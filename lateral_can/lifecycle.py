@@ -49,6 +49,7 @@ log = logging.getLogger("lateral_can.lifecycle")
 LIVE_SECTIONS = ("ttc", "sac")       # changed by SIGHUP without a restart (gains of the running controllers)
 ENGAGED = (State.ACTIVE, State.RAMP_DOWN)
 PRE_READY_PERIOD = 5.0               # s between start-timeout extensions without a watchdog
+_EPS = 1e-6                          # s: deadlines k*period within float rounding of a due time count as due
 
 
 def _changed(a: Any, b: Any) -> list[str]:
@@ -129,7 +130,7 @@ class Lifecycle:
         self._reload_requested = True
 
     def after_tick(self, service: Service, tick: Tick, r: TickResult) -> None:
-        t = tick.wakeup
+        t = tick.deadline + _EPS          # on the ticks' exact grid: a ping every 0.1 s is every 10th tick
         self.ticks += 1
         self.missed += tick.missed
         healthy = (service.link.healthy and tick.missed == 0
