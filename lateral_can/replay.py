@@ -13,14 +13,14 @@ it is decoded when it is read (as a receiver would) and counted in ``out_of_orde
 Ticks run through recording gaps: the roles go stale as they would on the car.
 
 Modes
-- ``estimate``: the chain in estimation only (no command roles are read): EKF side slip,
+- ``estimate``: the chain in estimation only (the command is held off): EKF side slip,
   bank and yaw rate, the SMO's load torque, the driven curvature r/v from the EKF; the
   safety layer's plausibility verdicts and faults.  Nothing engages.
 - ``shadow``: the chain as if engaged: ``engage = "angle"`` or ``"cascade"`` plays the
   driver's switch (off at the first tick, then on; off for one tick and on again whenever
   the controller is not engaged, so it engages as soon as the safety layer lets it); the
-  angle target is the map's ``command_angle`` if it has one, else the measured steering
-  angle (the torque that would have held the driver's line).  ``engage = "log"`` takes the
+  angle target is the log's own angle request while the log's command is in angle mode,
+  else the measured steering angle (the torque that would have held the driver's line).  ``engage = "log"`` takes the
   log's own command roles, as the service did.  Beside it the car's recorded torque
   command: frames of the map's ``torque_request`` output message in the log.  The torque
   is what the gate would have sent; the car's EPS did not get it, so where the map has no
@@ -143,13 +143,17 @@ class Replay:
         self.shadow = params.mode == SHADOW
         self.engage = ENGAGE[params.engage] if self.shadow else None
         store = codec.store
-        if self.engage is not None:
+        if self.shadow and self.engage is None:
+            if "command_mode" not in store.index:
+                raise ValueError(f"engage 'log' needs the command roles; the map {signal_map.name!r} has no "
+                                 f"command_mode")
+        elif self.shadow or "command_mode" in store.index:   # a store of our own: the switch is ours
+            if not self.shadow:
+                self.engage = Mode.OFF
             extra = tuple(r for r in ("command_mode", "command_angle") if r not in store.index)
             timeouts = dict(zip(store.names, store.timeouts))
             timeouts.update({r: math.inf for r in extra})
             store = RoleStore(timeouts)
-        elif self.shadow and "command_mode" not in store.index:
-            raise ValueError(f"engage 'log' needs the command roles; the map {signal_map.name!r} has no command_mode")
         self.store = store
         self.controller = Controller(store, params.chain, params.safety, signal_map)
         if self.engage == Mode.CASCADE:
@@ -223,18 +227,22 @@ class Replay:
         return r
 
     def _play_switch(self, t: float) -> None:
-        """The shadow store: the decoded roles, the switch, the angle target."""
+        """Our store: the decoded roles, the switch (estimate: always off), the angle target."""
         src, dst = self.codec.store, self.store
         n = len(src.values)
         dst.values[:n] = src.values
         dst.times[:n] = src.times
+        index = dst.index
+        if self.engage == Mode.OFF:
+            dst.values[index["command_mode"]], dst.times[index["command_mode"]] = 0.0, t
+            return
         engaged = self.controller.supervisor.engagement.state in _ENGAGED
         self._command = float(self.engage) if self._command == 0.0 or engaged else 0.0
-        index = dst.index
         i = index["command_mode"]
+        log_angle = i < n and t - src.times[i] <= src.timeouts[i] and src.values[i] == float(Mode.ANGLE)
         dst.values[i], dst.times[i] = self._command, t
-        i = index["command_angle"]
-        if i >= n and self._steer >= 0:         # no recorded angle command: follow the measured angle
+        if not log_angle and self._steer >= 0:   # the log asks for no angle: follow the measured one
+            i = index["command_angle"]
             dst.values[i], dst.times[i] = dst.values[self._steer], dst.times[self._steer]
 
     def _record(self, t: float, r: TickResult) -> None:
