@@ -23,6 +23,7 @@ CASCADE_ROLES = ESTIMATION_ROLES + ("command_mode", "path_lat_error", "path_head
 _VALUES = ("yaw_rate", "lat_accel", "speed", "steer_angle", "path_lat_error", "path_heading_error",
            "path_curvature", "path_curvature_rate", "command_angle")
 _MODES = {0.0: Mode.OFF, 1.0: Mode.ANGLE, 2.0: Mode.CASCADE}
+_OFF = Mode.OFF          # a module global: an Enum class attribute costs ~0.3 us a lookup (CPython 3.11)
 _NAN = math.nan
 
 
@@ -57,36 +58,33 @@ class InputReader:
         return tuple(role for role, _ in self._need[mode])
 
     def _missing(self, mode: Mode, t: float) -> tuple[str, ...]:
-        values, times, timeouts = self.store.values, self.store.times, self.store.timeouts
-        return tuple(role for role, i in self._need[mode]
-                     if i < 0 or t - times[i] > timeouts[i] or not math.isfinite(values[i]))
-
-    def _fresh(self, i: int, t: float) -> float:
-        store = self.store
-        if i < 0 or t - store.times[i] > store.timeouts[i]:
-            return _NAN
-        return store.values[i]
+        values, times, timeouts, isfinite = self.store.values, self.store.times, self.store.timeouts, math.isfinite
+        return tuple([role for role, i in self._need[mode]
+                      if i < 0 or t - times[i] > timeouts[i] or not isfinite(values[i])])
 
     def read(self, t: float, last_request: float) -> TickInput:
         """Chain input at time t; `last_request` stands for the applied torque when the car reports none."""
         store = self.store
-        values, times = store.values, store.times
-        v = [values[i] if i >= 0 else _NAN for i in self._idx]
-        (yaw_rate, lat_accel, speed, steer_angle, e_y, e_psi, kappa, kappa_rate, angle) = v
-        code = self._fresh(self._command, t)
-        requested = _MODES.get(code, Mode.OFF)
+        values, times, timeouts = store.values, store.times, store.timeouts
+        (yaw_rate, lat_accel, speed, steer_angle, e_y, e_psi, kappa, kappa_rate, angle) = [
+            values[i] if i >= 0 else _NAN for i in self._idx]
+        i = self._command
+        code = values[i] if i >= 0 and t - times[i] <= timeouts[i] else _NAN
+        requested = _MODES.get(code, _OFF)
         missing = self._missing(requested, t)
-        estimation_ready = not missing if requested == Mode.OFF else not self._missing(Mode.OFF, t)
-        driver, eps, eps_state = (self._fresh(i, t) for i in self._optional)
-        if self._optional[0] < 0:        # a car that does not report it: no override detection
-            driver = 0.0
+        # every mode needs the estimation roles: the mode's missing roles tell whether they are fresh
+        estimation_ready = not missing or (requested != _OFF and all(r not in missing for r in ESTIMATION_ROLES))
+        i, j, k = self._optional
+        driver = (values[i] if t - times[i] <= timeouts[i] else _NAN) if i >= 0 else 0.0   # none: no override detection
+        eps = values[j] if j >= 0 and t - times[j] <= timeouts[j] else _NAN
+        eps_state = values[k] if k >= 0 and t - times[k] <= timeouts[k] else _NAN
         applied = eps if math.isfinite(eps) else last_request
         i = self._path
         path_age = t - times[i] if i >= 0 else math.inf
         chain = new_tuple(ChainInput, (
             yaw_rate, lat_accel, speed, steer_angle, applied,
             e_y if e_y == e_y else 0.0, e_psi if e_psi == e_psi else 0.0, kappa if kappa == kappa else 0.0,
-            kappa_rate if kappa_rate == kappa_rate else 0.0, requested if not missing else Mode.OFF,
+            kappa_rate if kappa_rate == kappa_rate else 0.0, requested if not missing else _OFF,
             angle if angle == angle else 0.0, path_age))
         return new_tuple(TickInput, (chain, requested, code in _MODES, missing, estimation_ready, driver, eps, eps_state,
                                      t - max(times)))

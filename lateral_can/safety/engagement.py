@@ -30,6 +30,12 @@ class State(enum.IntEnum):
     FAULT = 4        # latched until the faults are gone and a new engage arrives
 
 
+# The members as module constants: a member looked up on its Enum class costs about 0.3 us
+# in CPython 3.11, a module global 0.02 us (the state machine runs every tick).
+OFF, READY, ACTIVE, RAMP_DOWN, FAULT = State
+_MODE_OFF = Mode.OFF
+
+
 class Transition(NamedTuple):
     state: State
     mode: Mode          # the mode the chain runs in (OFF unless ACTIVE)
@@ -42,9 +48,9 @@ class Engagement:
         self.reset()
 
     def reset(self) -> None:
-        self.state = State.OFF
-        self.mode = Mode.OFF
-        self._after_ramp = State.READY
+        self.state = OFF
+        self.mode = _MODE_OFF
+        self._after_ramp = READY
         self._last_requested: Mode | None = None
 
     def step(self, ready: bool, requested: Mode | None, mode_ready: bool, faults: int, override: bool,
@@ -52,62 +58,62 @@ class Engagement:
         """One tick.  `ready`: the estimation inputs are fresh and valid; `requested`: the command's
         mode (None while the command is stale); `mode_ready`: the requested mode's inputs are fresh;
         `faults`: Fault bits present now; `torque_zero`: the gate's last output was zero."""
-        edge = requested is not None and requested != Mode.OFF and self._last_requested == Mode.OFF
+        edge = requested is not None and requested != _MODE_OFF and self._last_requested == _MODE_OFF
         self._last_requested = requested
         if requested is None:
-            requested = Mode.OFF
+            requested = _MODE_OFF
         state, reason = self.state, None
-        if state == State.ACTIVE:
+        if state == ACTIVE:
             if faults:
-                state, reason, self._after_ramp = State.RAMP_DOWN, "fault", State.FAULT
+                state, reason, self._after_ramp = RAMP_DOWN, "fault", FAULT
             elif override:
-                state, reason, self._after_ramp = State.RAMP_DOWN, "driver override", State.READY
-            elif requested == Mode.OFF:
-                state, reason, self._after_ramp = State.RAMP_DOWN, "disengage", State.READY
+                state, reason, self._after_ramp = RAMP_DOWN, "driver override", READY
+            elif requested == _MODE_OFF:
+                state, reason, self._after_ramp = RAMP_DOWN, "disengage", READY
             else:
                 self.mode = requested
-        elif state == State.RAMP_DOWN:
-            if faults and self._after_ramp != State.FAULT:
-                reason, self._after_ramp = "fault", State.FAULT
+        elif state == RAMP_DOWN:
+            if faults and self._after_ramp != FAULT:
+                reason, self._after_ramp = "fault", FAULT
             if torque_zero:
                 state, reason = self._after_ramp, reason or "torque at zero"
         elif faults:
-            if state != State.FAULT:
-                state, reason = State.FAULT, "fault"
-        elif state == State.FAULT:
+            if state != FAULT:
+                state, reason = FAULT, "fault"
+        elif state == FAULT:
             if edge:
-                state, reason = self._engage(ready, requested, mode_ready, override, fallback=State.READY)
+                state, reason = self._engage(ready, requested, mode_ready, override, fallback=READY)
         elif not ready:
-            if state != State.OFF:
-                state, reason = State.OFF, "inputs not ready"
-        elif state == State.OFF:
-            state, reason = State.READY, "inputs ready"
+            if state != OFF:
+                state, reason = OFF, "inputs not ready"
+        elif state == OFF:
+            state, reason = READY, "inputs ready"
         elif edge:
-            state, reason = self._engage(ready, requested, mode_ready, override, fallback=State.READY)
-        if state != State.ACTIVE:
-            self.mode = Mode.OFF
+            state, reason = self._engage(ready, requested, mode_ready, override, fallback=READY)
+        if state != ACTIVE:
+            self.mode = _MODE_OFF
         self.state = state
-        return new_tuple(Transition, (state, self.mode, state == State.RAMP_DOWN and self._after_ramp == State.FAULT,
+        return new_tuple(Transition, (state, self.mode, state == RAMP_DOWN and self._after_ramp == FAULT,
                                       reason))
 
     def fault(self) -> Transition:
         """A fault found after the chain ran (estimators, the chain's own output): the same
         transition as a fault at the start of the tick."""
         state = self.state
-        if state in (State.ACTIVE, State.RAMP_DOWN):
-            state = State.RAMP_DOWN
-            self._after_ramp = State.FAULT
+        if state in (ACTIVE, RAMP_DOWN):
+            state = RAMP_DOWN
+            self._after_ramp = FAULT
         else:
-            state = State.FAULT
+            state = FAULT
         changed = state != self.state
-        self.state, self.mode = state, Mode.OFF
-        return new_tuple(Transition, (state, Mode.OFF, state == State.RAMP_DOWN, "fault" if changed else None))
+        self.state, self.mode = state, _MODE_OFF
+        return new_tuple(Transition, (state, _MODE_OFF, state == RAMP_DOWN, "fault" if changed else None))
 
     def _engage(self, ready: bool, requested: Mode, mode_ready: bool, override: bool,
                 fallback: State) -> tuple[State, str]:
         if not ready or not mode_ready:
-            return (fallback if ready else State.OFF), "engage refused: inputs not fresh"
+            return (fallback if ready else OFF), "engage refused: inputs not fresh"
         if override:
             return fallback, "engage refused: driver override"
         self.mode = requested
-        return State.ACTIVE, "engage"
+        return ACTIVE, "engage"

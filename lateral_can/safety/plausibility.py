@@ -196,6 +196,7 @@ class PlausibilityMonitor:
         self._why = [0] * 6
         self._r_f = self._a_f = self._rd_f = math.nan
         self._result = self._verdict(False, 1, 1, 1, 1, 0, 0, 0)
+        self._key: tuple[int, ...] | None = None     # the reasons and pairs _result was made of
 
     def _signal(self, i: int, x: float, dt: float) -> int:
         """RANGE / RATE code of a finite value (0: fine); tracks the last value and the hold."""
@@ -353,8 +354,11 @@ class PlausibilityMonitor:
         w4 = latch(4, 0 if abs(eps_torque) <= p.eps_torque_max else 2, False, dt) if fin(eps_torque) else why[4]
         w5 = (latch(5, 0 if abs(driver_torque) <= p.driver_torque_max else 2, False, dt)
               if fin(driver_torque) else why[5])
-        self._result = result = self._verdict(True, w0, w1, w2, w3, w4, w5, pairs)
-        return result
+        key = (w0, w1, w2, w3, w4, w5, pairs)
+        if key != self._key:                # mostly the last tick's verdict (all clear): made once
+            self._key = key
+            self._result = self._verdict(True, *key)
+        return self._result
 
     def _gap(self, i: int, dt: float) -> int:
         self._since[i] += dt

@@ -22,7 +22,7 @@ from ..chain import ChainOutput, Mode
 from ..inputs import TickInput
 from ..models.vehicle import VehicleParams
 from ..numeric import new_tuple
-from .engagement import Engagement, State
+from .engagement import ACTIVE, FAULT, RAMP_DOWN, Engagement, State
 from .estimator_health import EstimatorHealth, EstimatorHealthParams
 from .flags import Fault
 from .override import DriverOverride, OverrideParams
@@ -31,6 +31,10 @@ from .torque_gate import TorqueGate, TorqueLimits
 
 # EPS_STATE codes of the vehicle interface (dbc/lateral_can.dbc)
 EPS_READY, EPS_ACTIVE, EPS_FAULT = 1, 2, 3
+# Fault bits as plain ints: an IntFlag `|` costs about 2 us in CPython 3.11, an int's 0.01 us.
+(_STALE, _BUS_SILENT, _BAD_FRAMES, _IMPLAUSIBLE, _ESTIMATOR, _BUS_ERROR, _OVERRUN, _EPS, _CHAIN) = (
+    int(f) for f in (Fault.STALE, Fault.BUS_SILENT, Fault.BAD_FRAMES, Fault.IMPLAUSIBLE, Fault.ESTIMATOR,
+                     Fault.BUS_ERROR, Fault.OVERRUN, Fault.EPS, Fault.CHAIN))
 
 
 @dataclass(frozen=True)
@@ -111,19 +115,19 @@ class Supervisor:
         faults = self._post_faults
         self._post_faults = 0
         state = self.engagement.state
-        engaged = state == State.ACTIVE
+        engaged = state == ACTIVE
         if inp.since_frame > p.bus_timeout and inp.since_frame != math.inf:
-            faults |= Fault.BUS_SILENT
+            faults |= _BUS_SILENT
         if not bus_ok:
-            faults |= Fault.BUS_ERROR
+            faults |= _BUS_ERROR
         if bad_frames:
-            faults |= Fault.BAD_FRAMES
+            faults |= _BAD_FRAMES
         if engaged and inp.missing:
-            faults |= Fault.STALE
+            faults |= _STALE
         eps_state = inp.eps_state
         eps_usable = eps_state != eps_state or eps_state in (EPS_READY, EPS_ACTIVE)
         if eps_state == EPS_FAULT:
-            faults |= Fault.EPS
+            faults |= _EPS
         # EPS off or temporarily unavailable while engaged (it timed out a late request, say): it
         # takes no torque, so the torque goes to zero in 3 ticks and the frames go inactive until
         # the EPS is back; the engagement stays (openpilot's temporary steering fault)
@@ -132,11 +136,11 @@ class Supervisor:
         plausible = self.plausibility.step(dt, chain_input.yaw_rate, chain_input.lat_accel, chain_input.speed,
                                            chain_input.steer_angle)
         if fresh and not plausible.ok:         # missing values make the service not ready, not faulted
-            faults |= Fault.IMPLAUSIBLE
+            faults |= _IMPLAUSIBLE
         late = lateness > p.overrun_bound
         self._late_run = self._late_run + 1 if late else 0
         if self._late_run >= p.overrun_limit:
-            faults |= Fault.OVERRUN
+            faults |= _OVERRUN
         self._hold = late
         driver = inp.driver_torque
         if driver == driver:
@@ -149,11 +153,11 @@ class Supervisor:
         ready = fresh and plausible.ok
         t = self.engagement.step(ready, inp.requested if inp.command_fresh else None, not inp.missing and eps_usable, faults, override,
                                  self._torque == 0.0)
-        self.latched = self.latched | faults if t.state == State.FAULT or t.fast else 0
+        self.latched = self.latched | faults if t.state == FAULT or t.fast else 0
         self.faults = faults
         self._eps = inp.eps_torque
         self._transition = t
-        return new_tuple(Decision, (t.mode, t.state == State.ACTIVE))
+        return new_tuple(Decision, (t.mode, t.state == ACTIVE))
 
     def after(self, dt: float, out: ChainOutput) -> SafetyOutput:
         """The torque to send for the chain's output of this tick."""
@@ -161,23 +165,23 @@ class Supervisor:
         post = 0
         health = self.health.step(out.ekf, out.obs)
         if self._fresh and not health.ok:
-            post |= Fault.ESTIMATOR
-        if t.state == State.ACTIVE and not out.valid:
-            post |= Fault.CHAIN
+            post |= _ESTIMATOR
+        if t.state == ACTIVE and not out.valid:
+            post |= _CHAIN
         self._post_faults = post
-        request = out.torque if t.state == State.ACTIVE else 0.0
+        request = out.torque if t.state == ACTIVE else 0.0
         if post:
             later = self.engagement.fault()
             t = later if later.reason else t._replace(fast=later.fast)
             self._transition = t
             self.latched |= post
-        away = self._eps_away and t.state == State.ACTIVE
-        allowed = t.state == State.ACTIVE and not away
+        away = self._eps_away and t.state == ACTIVE
+        allowed = t.state == ACTIVE and not away
         fast = t.fast or away
-        gate = self.gate.step(dt, request, self._eps, allowed, fault_ramp=fast, hold=self._hold)
+        gate = self.gate.step(dt, request, self._eps, allowed, fast, self._hold)
         self._torque = gate.torque
         limits = gate.limits | out.limits
         state = t.state
-        active = (state == State.ACTIVE and not away) or (state in (State.ACTIVE, State.RAMP_DOWN) and gate.torque != 0.0)
+        active = (state == ACTIVE and not away) or (state in (ACTIVE, RAMP_DOWN) and gate.torque != 0.0)
         return new_tuple(SafetyOutput, (gate.torque, active, state, self.faults | post | self.latched, limits,
                                         out.torque, self._override, t.reason, not health.ok))
