@@ -247,11 +247,13 @@ class Lifecycle:
     # ---------------------------------------------------------------- learned state
 
     def _save_step(self, service: Service, t: float) -> None:
-        if self.store is None or self.save_every <= 0.0 or not learning_blocks(service.chain):
+        if self.store is None or self.save_every <= 0.0:
             return
         if self._next_save is None:
             self._next_save = t + self.save_every
         elif t >= self._next_save and (self._writing is None or self._writing.done()):
             self._next_save = t + self.save_every
+            if not learning_blocks(service.chain):
+                return
             data = self.store.snapshot(service.chain)
             self._writing = asyncio.get_running_loop().run_in_executor(None, self.store.write, data)
