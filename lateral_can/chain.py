@@ -17,8 +17,9 @@ angle mode the request is an explicit steering-wheel angle, so only the angle an
 rate bounds apply (ISO 11270's acceleration and jerk are bounds on a commanded path).
 While the limiter cuts, the TTC's adaptation is frozen (its adaptive laws would
 integrate an error the cut command cannot remove: engaging 0.1 m off the path at 20 m/s
-then grew into an 18 m oscillation), and on engagement the path errors reach the TTC
-blended in over `engage_blend` s, so the TTC starts from no error instead of a step.
+then grew into an 18 m oscillation), and from an engagement on the TTC tracks a merge path
+(control/merge.py) from the car to the path, within half the ISO bounds, so it starts
+from no error instead of a step.
 
 Controllers are chosen by name (`TTCS`, `SACS`); any TTC cascades with any SAC.
 The chain holds the controller's nominal models (`vehicle`, `eps`): every block is
@@ -36,6 +37,7 @@ from typing import Any, NamedTuple
 from .control.abs_sac import AbsSacParams, AbsSteeringAngleController
 from .control.baselines import LqrParams, LqrTracker, PurePursuitParams, PurePursuitTracker, StanleyParams, StanleyTracker
 from .control.interfaces import NAN, SACInput, SACOutput, TTCInput, TTCOutput
+from .control.merge import MergeParams, MergePath
 from .control.pid import PidParams, PidSAC
 from .control.reference import ReferenceFilter, ReferenceParams
 from .control.smc import FgSmcParams, FixedGainSMC, VariableGainSMC, VgSmcParams
@@ -84,11 +86,9 @@ class ChainParams:
     reference: ReferenceParams = field(default_factory=ReferenceParams)
     path: PathPredictorParams = field(default_factory=PathPredictorParams)
     lateral_limits: LateralLimits = field(default_factory=LateralLimits)
-    engage_blend: float = 1.5   # s: time constant over which the path errors at engagement reach the TTC (0: at once)
+    merge: MergeParams = field(default_factory=MergeParams)
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.engage_blend) and self.engage_blend >= 0.0):
-            raise ValueError(f"chain.engage_blend must be a finite number of seconds >= 0, got {self.engage_blend!r}")
         for layer, name, table, params in (("ttc", self.ttc, TTCS, self.ttc_params),
                                            ("sac", self.sac, SACS, self.sac_params)):
             if name not in table:
@@ -152,12 +152,11 @@ class Chain:
         self._limit = params.eps.torque_limit
         self._mode = Mode.OFF
         self._cut = False          # the lateral limiter cut the last tick's command: the TTC does not adapt
-        self._blend = (0.0, 0.0)   # m, rad: the part of the path errors not yet handed to the TTC
-        self._blend_decay = math.exp(-0.01 / params.engage_blend) if params.engage_blend > 0.0 else 0.0
+        self.merge = MergePath(params.merge)
 
     def reset(self) -> None:
         for block in (self.ekf, self.smo, self.ttc, self.sac, self.reference, self.path, self.limiter,
-                      self.angle_limiter):
+                      self.angle_limiter, self.merge):
             block.reset()
         self._mode = Mode.OFF
 
@@ -181,13 +180,13 @@ class Chain:
         if mode == _CASCADE:
             beta, bank = (ekf[0], ekf[3] * self._inv_m) if ekf[5] else (0.0, 0.0)
             path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, yaw_rate, beta)
-            if entered:                        # blend in: the errors at engagement fade over engage_blend s
-                self._blend = (path[0], path[1])
+            if entered:                        # the merge path from the car to the path starts here
+                m = self.merge.start(path[0], path[1], kappa - yaw_rate / speed if speed > 0.0 else 0.0, speed)
             else:
-                k = self._blend_decay
-                self._blend = (self._blend[0] * k, self._blend[1] * k)
-            ttc = self.ttc.step(dt, new_tuple(TTCInput, (path[0] - self._blend[0], path[1] - self._blend[1], kappa,
-                                                         kappa_rate, speed, yaw_rate, beta, delta, bank)),
+                m = self.merge.step(dt, speed)
+            ttc = self.ttc.step(dt, new_tuple(TTCInput, (path[0] - m[0], path[1] - m[1], kappa - m[2],
+                                                         kappa_rate - speed * m[3], speed, yaw_rate, beta, delta,
+                                                         bank)),
                                 adapt and not self._cut)
             delta_des, valid, kappa_est = ttc[0], ttc[1] and path[2], ttc[2]
             target = delta_des * ratio

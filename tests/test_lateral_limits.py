@@ -506,7 +506,7 @@ def test_the_limiter_in_the_loop_does_not_wind_up_the_ttc():
     """Engaging 0.1 m off a straight path at 20 m/s: the ISO jerk bound cuts the TTC's first
     commands.  With the TTC's adaptation running on through the cuts the loop went into a
     growing oscillation (18.6 m off the path in 6 s); frozen while the limiter cuts, and with the
-    engagement errors blended in, it converges without overshooting the start."""
+    engagement errors handed in along the merge path, it converges without overshooting the start."""
     spec = {"name": "engage-offset", "mode": "cascade", "duration": 6.0, "speed": 20.0, "initial": {"e_y": 0.1}}
     result = run(spec, SimConfig())
     assert result.metrics["lat_err_max_m"] <= 0.11 and result.metrics["lat_err_final_m"] <= 0.02

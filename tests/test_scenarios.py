@@ -31,6 +31,14 @@ def test_scenario_meets_its_criteria_over_the_virtual_bus(name):
     assert m["frames_sent_service"] >= m["ticks"]         # a request every tick (plus the status frames)
 
 
+@pytest.mark.parametrize("name", names(faults=True))
+def test_fault_scenario_meets_its_criteria_over_the_virtual_bus(name):
+    """Back on the path after the fault and the driver's new engage (the merge path, measured:
+    0.004-0.034 m in the last second; the two that drift 3.5-3.9 m off merge for about 5 s)."""
+    result = demo(name)
+    assert not failed_criteria(result)
+
+
 @pytest.mark.parametrize("name", ["sac-square-18", "ttc-ramp-0.003"])
 def test_sim_and_demo_agree(name):
     """Same chain, same plant, same sensors: only the transport differs (frames through the DBC,
