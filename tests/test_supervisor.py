@@ -321,3 +321,29 @@ def test_reset_forgets_engagement_faults_and_the_last_torque():
     car.controller.reset()
     assert (car.controller.sent, car.controller.supervisor.latched, car.controller.supervisor.engagement.state) == \
         (0.0, 0, State.OFF)
+
+
+def test_a_role_back_from_stale_is_not_judged_on_its_stored_value():
+    """The yaw rate stale for 2 s in a weave: its stored value stays the same to the bit while the
+    steering model's yaw rate moves, which is what the stuck check looks for.  The monitor gets
+    NaN for a stale role (nothing to judge, its hold restarts), so the fresh yaw rate after the
+    gap is plausible; judged on the stored value it faulted IMPLAUSIBLE (stuck) on its return."""
+    car = Car()
+    mon = car.controller.supervisor.plausibility
+    v = car.values["speed"]
+    gain = v / (mon._ratio * (mon._wheelbase + mon._k_us * v * v))    # yaw rate per steering-wheel rad
+
+    def weave(seconds):
+        out = []
+        for _ in range(int(seconds / DT)):
+            steer = 0.5 * math.sin(2.0 * math.pi * 0.5 * car.k * DT)
+            car.values.update(steer_angle=steer, yaw_rate=gain * steer, lat_accel=v * gain * steer)
+            out.append(car.tick())
+        return out
+
+    assert all(r.safety.state == State.READY and r.safety.faults == 0 for r in weave(3.0)[10:])
+    car.silent = {"yaw_rate"}
+    assert {r.safety.state for r in weave(2.0)[30:]} == {State.OFF}
+    car.silent = set()
+    back = weave(2.0)
+    assert all(r.safety.faults == 0 for r in back) and back[-1].safety.state == State.READY

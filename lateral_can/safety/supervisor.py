@@ -133,8 +133,15 @@ class Supervisor:
         # the EPS is back; the engagement stays (openpilot's temporary steering fault)
         self._eps_away = engaged and not eps_usable and eps_state != EPS_FAULT
         fresh = inp.estimation_ready
-        plausible = self.plausibility.step(dt, chain_input.yaw_rate, chain_input.lat_accel, chain_input.speed,
-                                           chain_input.steer_angle)
+        yaw_rate, lat_accel, speed, steer_angle = chain_input[:4]
+        missing = inp.missing
+        if missing:        # a stale role's stored value is not a measurement: nothing to judge (NaN)
+            nan = math.nan
+            yaw_rate = nan if "yaw_rate" in missing else yaw_rate
+            lat_accel = nan if "lat_accel" in missing else lat_accel
+            speed = nan if "speed" in missing else speed
+            steer_angle = nan if "steer_angle" in missing else steer_angle
+        plausible = self.plausibility.step(dt, yaw_rate, lat_accel, speed, steer_angle)
         if fresh and not plausible.ok:         # missing values make the service not ready, not faulted
             faults |= _IMPLAUSIBLE
         late = lateness > p.overrun_bound
