@@ -43,7 +43,7 @@ _REPORT = (
 
 def _logging(verbose: bool) -> None:
     """Lines on stderr as a terminal, a pipe or journald keeps them (lateral_can.logs; no colour)."""
-    from .logs import configure
+    from .log_setup import configure
 
     configure(verbose)
 
@@ -269,8 +269,11 @@ def emulate(scenario, interface, channel, seed, duration, commands, json_path, l
 @set_option
 def config_cmd(print_defaults, config_path, overrides) -> None:
     """Check a configuration (every key validated), or print the defaults."""
+    if print_defaults:      # the defaults, whatever the files around say
+        click.echo(render_config(None), nl=False)
+        return
     config = _config(service_config_path(config_path, os.environ), overrides)
-    click.echo(render_config(None if print_defaults else config), nl=False)
+    click.echo(render_config(config), nl=False)
 
 
 @main.command()

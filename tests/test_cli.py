@@ -28,3 +28,12 @@ def test_sim_lists_and_rejects_unknown_scenarios():
     assert res.exit_code == 2 and "unknown scenario 'nope'" in res.output
     res = runner.invoke(main, ["sim", "--ttc", "mpc"])
     assert res.exit_code == 2
+
+
+def test_print_defaults_prints_them_whatever_config_file_is_around(tmp_path):
+    broken = tmp_path / "config.toml"
+    broken.write_text("[vehicle]\nmass = -1\n")
+    res = CliRunner().invoke(main, ["config", "--print-defaults"], env={"LATERAL_CAN_CONFIG": str(broken)})
+    assert res.exit_code == 0 and "mass = 1600.0" in res.output
+    res = CliRunner().invoke(main, ["config"], env={"LATERAL_CAN_CONFIG": str(broken)})
+    assert res.exit_code == 2 and "vehicle.mass" in res.output       # checking it names the key

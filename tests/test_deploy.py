@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from lateral_can.cli import main
 from lateral_can.config import SYSTEM_CONFIG, load_config, service_config_path
-from lateral_can.logs import JournalFormatter, formatter, is_journal, syslog_priority
+from lateral_can.log_setup import JournalFormatter, formatter, is_journal, syslog_priority
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "lateral_can" / "deploy"
