@@ -265,7 +265,7 @@ def _decoder(roles: Sequence[_RxRole], mux: _Field | None = None, pages: frozens
     with a multiplexer ``mux``, a frame whose value is not in ``pages`` stores nothing and
     returns ``MULTIPLEXER``."""
     fields = [f for r in roles for f in r.fields] + ([mux] if mux else [])
-    lines = [f"def decode_roles(data, values, times, t, reject):"]
+    lines = ["def decode_roles(data, values, times, t, reject):"]
     if any(not f.big_endian for f in fields):
         lines.append("    le = _from_bytes(data, 'little')")
     if any(f.big_endian for f in fields):

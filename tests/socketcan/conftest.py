@@ -7,6 +7,8 @@
 - ``candump(*filters)``: a context manager running ``candump -L`` that returns only once
   candump is receiving (it waits for its own probe frame, see ``PROBE_ID``).
 - ``can_tool(*argv)``: run a can-utils command (``cansend vcan0 123#DEADBEEF``) to completion.
+- ``iface``: a private vcan interface (not vcan0, which others share), up, deleted after the
+  test: for tests that take their interface down (needs CAP_NET_ADMIN: root in the guest).
 
 Frames on vcan0 are shared by every socket on it; on a native vcan other test runs may
 be sending too, so filter on IDs and match on data rather than counting everything.
@@ -238,3 +240,21 @@ def candump(vcan: str, spawn, open_bus) -> Callable[..., AbstractContextManager[
             child.stop()
 
     return _candump
+
+
+def _ip_link(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", "link", *args], capture_output=True, text=True, timeout=30)
+
+
+@pytest.fixture
+def iface(vcan: str) -> Iterator[str]:
+    name = f"lcv{os.getpid() % 100000}"
+    _ip_link("del", name)
+    made = _ip_link("add", "dev", name, "type", "vcan")
+    if made.returncode != 0 or _ip_link("set", "up", name).returncode != 0:
+        reason = f"cannot create a vcan interface to take down (needs CAP_NET_ADMIN): {made.stderr.strip()}"
+        if os.environ.get("LATERAL_CAN_REQUIRE_VCAN") == "1":
+            pytest.fail(reason, pytrace=False)
+        pytest.skip(reason)
+    yield name
+    _ip_link("del", name)

@@ -1,17 +1,14 @@
 """BusLink on a real SocketCAN vcan while the interface goes down and comes back, is deleted
 and re-created, and carries error frames (issue #4, "Bus errors").  Run with .ci/run-socketcan.
 
-Each test takes down its own vcan interface (created here, deleted after) rather than
-vcan0, which other tests and, natively, other programs share; creating one needs
-CAP_NET_ADMIN (root in the user-mode-Linux guest).  A second socket on the interface is
+Each test takes down its own vcan interface (the ``iface`` fixture of conftest.py) rather
+than vcan0, which other tests and, natively, other programs share.  A second socket on the interface is
 the outside observer of what went out.  Inside the guest system calls are 20-50x slower:
 the checks are orderings and counts, the time bounds generous.
 """
 
 import asyncio
 import errno
-import os
-import subprocess
 import threading
 import time
 
@@ -31,28 +28,9 @@ def only(*ids: int) -> list[dict]:
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
 
-def ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", "link", *args], capture_output=True, text=True, timeout=30)
-
-
 async def aip(*args: str) -> None:
     proc = await asyncio.create_subprocess_exec("ip", "link", *args)
     assert await proc.wait() == 0, f"ip link {' '.join(args)} failed"
-
-
-@pytest.fixture
-def iface(vcan):
-    """A private vcan interface, up; deleted after the test."""
-    name = f"lcbf{os.getpid() % 100000}"
-    ip("del", name)
-    made = ip("add", "dev", name, "type", "vcan")
-    if made.returncode != 0 or ip("set", "up", name).returncode != 0:
-        reason = f"cannot create a vcan interface to take down (needs CAP_NET_ADMIN): {made.stderr.strip()}"
-        if os.environ.get("LATERAL_CAN_REQUIRE_VCAN") == "1":
-            pytest.fail(reason, pytrace=False)
-        pytest.skip(reason)
-    yield name
-    ip("del", name)
 
 
 class Observer:

@@ -119,21 +119,6 @@ def ip(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", "link", *args], capture_output=True, text=True, timeout=30)
 
 
-@pytest.fixture
-def iface(vcan):
-    """A private vcan interface, up; deleted after the test (vcan0 is shared)."""
-    name = f"lcsf{os.getpid() % 100000}"
-    ip("del", name)
-    made = ip("add", "dev", name, "type", "vcan")
-    if made.returncode != 0 or ip("set", "up", name).returncode != 0:
-        reason = f"cannot create a vcan interface to take down (needs CAP_NET_ADMIN): {made.stderr.strip()}"
-        if os.environ.get("LATERAL_CAN_REQUIRE_VCAN") == "1":
-            pytest.fail(reason, pytrace=False)
-        pytest.skip(reason)
-    yield name
-    ip("del", name)
-
-
 class LogLine(NamedTuple):
     t: float                  # time.time() when the line arrived
     text: str
