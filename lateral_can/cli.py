@@ -383,6 +383,11 @@ def systemd_unit(exec_path, network) -> None:
     click.echo(unit, nl=False)
 
 
+from .compare_cli import compare as _compare  # noqa: E402  (the command lives beside its sweep)
+
+main.add_command(_compare)
+
+
 async def _until_signal(body, on_hup=None) -> None:
     """Run body(stop_event); SIGINT and SIGTERM set the event, so the body ends cleanly; SIGHUP calls on_hup."""
     stop = asyncio.Event()
