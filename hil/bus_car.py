@@ -12,13 +12,17 @@ A scenario's `faults` (hil.faults) act on the frames advance() returns; during a
 `eps_fault` the EPS ignores torque requests (receive() does not pass them to the plant,
 which keeps the last one from before the fault and times it out).  Without faults the
 frames are exactly those of the plain car.
+
+`tap(msg, t)` (optional) sees every frame the car puts on the bus and every frame it
+receives, with the car's time (plant time: s since run() started): what a recorder
+beside the car would log (`lateral-can emulate --log`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import can
@@ -34,13 +38,15 @@ DEFAULT_MAP = Path(__file__).resolve().parents[1] / "dbc" / "lateral_can.map.tom
 
 class BusCar:
     def __init__(self, spec: Mapping, bus: can.BusABC, params: EmulatorParams = EmulatorParams(), seed: int = 0,
-                 signal_map: Path = DEFAULT_MAP, commands: bool = True) -> None:
+                 signal_map: Path = DEFAULT_MAP, commands: bool = True,
+                 tap: Callable[[can.Message, float], None] | None = None) -> None:
         """`commands=False`: the car does not play the driver's switch (LATERAL_COMMAND): another
         client on the bus engages and disengages."""
         db, smap = load_interface(signal_map)
         self.codec = Codec(db, smap)
         self.emu = Emulator(spec, params, seed)
         self.bus = bus
+        self.tap = tap
         # role -> (message, signal, DBC units per SI unit) for every single-signal role the map binds
         self._tx = {name: (r.message, r.signals[0], 1.0 / r.scale) for name, r in smap.roles.items()
                     if len(r.signals) == 1 and (commands or not name.startswith("command_"))}
@@ -62,6 +68,8 @@ class BusCar:
 
     def receive(self, msg: can.Message, t: float) -> None:
         """A frame from the bus at time t: keep it if it is a valid torque request."""
+        if self.tap is not None:
+            self.tap(msg, t)
         result, values = self.codec.decode_signals(msg, t)
         if values is None:
             if result.message == self._req_msg:
@@ -88,11 +96,14 @@ class BusCar:
         out = [self.codec.encode_signals(message, values, ts).frame for (message, ts), values in frames.items()]
         return out if self.faults is None else self.faults.apply(out, t)
 
-    def _send(self, frames: list[can.Message]) -> None:
+    def _send(self, frames: list[can.Message], t: float) -> None:
+        tap = self.tap
         for frame in frames:
             try:
                 self.bus.send(frame, timeout=0.0)
                 self.sent += 1
+                if tap is not None:
+                    tap(frame, t)
             except (can.CanError, OSError):
                 self.send_errors += 1
 
@@ -115,7 +126,7 @@ class BusCar:
                 if poll:
                     while (msg := self.bus.recv(timeout=0.0)) is not None:
                         self.receive(msg, now)
-                self._send(self.advance(now))
+                self._send(self.advance(now), now)
                 if log_every > 0 and k % log_every == 0:
                     self.log.append((now, self.emu.truth(), self.request, dict(self.status)))
                 k += 1

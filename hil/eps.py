@@ -81,6 +81,20 @@ class SteeringParams:
         """The mechanics whose rigid motion is the lumped model `eps` (3.1)."""
         return cls(inertia=eps.inertia, damping=eps.damping, friction=eps.friction, **overrides)
 
+    def lumped(self, step: float) -> tuple[float, float, float]:
+        """(J, b, F) of (3.1) as the sampled pinion angle and reported pinion torque show them
+        at low frequency (what `lateral-can identify` recovers from a hoist sweep, docs/emulator.md):
+
+            J_eq = J - b_r^2/k - b*h/2,   b_eq = b,   F_eq = F
+
+        -b_r^2/k: the rack seen through the gear spring, Z_r/(1 + Z_r/k) with Z_r = J_r s^2 + b_r s,
+        whose s^2 term is J_r - b_r^2/k (the rack damping's share b_r = b*J_r/J).  -b*h/2: the
+        torque of a plant step acts over the step before the sample that reports it, half a step
+        (h) ahead of the angle it moves, and b*theta'(t - h/2) = b*theta' - (b*h/2)*theta''.
+        Backlash and stiction act only at reversals and at rest, which the identification skips."""
+        br = self.damping * self.rack_inertia_share
+        return self.inertia - br * br / self.gear_stiffness - 0.5 * step * self.damping, self.damping, self.friction
+
     @property
     def backlash(self) -> float:
         """Half the dead band, rad at the pinion."""

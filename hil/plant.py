@@ -92,7 +92,7 @@ class Emulator:
         angle = scenario.get("angle_deg")
         self._angle = profile(angle) if angle is not None else None
         self._road = Road(scenario)
-        self.body = Body(params.car)
+        self.body = Body(params.car, hoist=bool(scenario.get("hoist", False)))
         self.gear = SteeringGear(params.steering)
         self.ecu = EpsController(params.ecu)
         vp = params.car.vehicle

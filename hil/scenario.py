@@ -7,6 +7,8 @@ simulator reads the same files):
     curvature (1/m profile), bank_deg (deg profile), angle_deg (deg profile at the
     steering wheel, angle mode), driver_torque (N m profile at the pinion, load sign),
     initial (plant state overrides, SI), criteria (metric name -> upper bound),
+    hoist (true: the car stands on a hoist, tires off the ground: no tire forces, no
+    aligning moment; needs speed = 0; for EPS identification sweeps, eps-sweep),
     faults (an array of tables [[faults]]: kind, start, duration, message or role, and the
     kind's params; hil.faults), settings (the controller's configuration the scenario
     assumes: section -> key -> value as in the service's config file, e.g. a test track's
@@ -35,7 +37,7 @@ from .sensors import ROLES
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 KEYS = frozenset({"name", "description", "mode", "duration", "speed", "curvature", "bank_deg", "angle_deg",
-                  "driver_torque", "initial", "criteria", "faults", "command", "settings"})
+                  "driver_torque", "initial", "criteria", "faults", "command", "settings", "hoist"})
 PROFILE_KEYS = ("speed", "curvature", "bank_deg", "angle_deg", "driver_torque")
 INITIAL_KEYS = frozenset({"beta", "yaw_rate", "e_y", "e_psi", "theta", "rate"})
 METRICS = frozenset({"lat_err_max_m", "lat_err_rms_m", "lat_err_final_m", "steer_err_rms_deg", "steer_err_final_deg",
@@ -77,6 +79,11 @@ def validate(spec: Mapping) -> None:
     duration = spec.get("duration")
     if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not (0.0 < duration < 3600.0):
         raise ValueError(f"scenario {name}: duration must be a number of seconds in (0, 3600)")
+    hoist = spec.get("hoist", False)
+    if not isinstance(hoist, bool):
+        raise ValueError(f"scenario {name}: hoist must be true or false, got {hoist!r}")
+    if hoist and spec.get("speed") != 0:
+        raise ValueError(f"scenario {name}: hoist = true needs speed = 0 (a car on a hoist does not drive)")
     if spec.get("mode", "cascade") == "angle" and "angle_deg" not in spec:
         raise ValueError(f"scenario {name}: angle mode needs an angle_deg profile")
     for key in PROFILE_KEYS:

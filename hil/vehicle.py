@@ -6,6 +6,9 @@ model's slope at small slip), the Pacejka aligning moment of lateral_can.models.
 (3.8-3.10) at the pinion, and the exact Frenet path errors ("path minus vehicle") of
 models.vehicle.path_error_derivatives.  Integrated with Heun's method over a body step
 (5 ms in the emulator), the inputs taken at both ends of the step.
+
+On a hoist (``hoist=True``: the wheels off the ground) the tires carry no force and
+the steering no aligning moment: forces() is zero and the body does not move.
 """
 
 from __future__ import annotations
@@ -42,6 +45,9 @@ class Forces(NamedTuple):
     aligning_slope: float  # N m/rad, d aligning / d rack angle (pinion scale), body state held
 
 
+_HOISTED = Forces(0.0, 0.0, 0.0, 0.0, 0.0)
+
+
 class Body:
     """The body state (beta, psi', e_y, e_psi, distance) and its integration.
 
@@ -52,8 +58,9 @@ class Body:
     140 1/s at 1 m/s, 10-30 1/s at road speeds), inside Heun's real-axis stability limit
     of 2; against 1 kHz the error is below 1e-3 of the response (tests/test_hil_plant.py)."""
 
-    def __init__(self, params: CarParams = CarParams()) -> None:
+    def __init__(self, params: CarParams = CarParams(), hoist: bool = False) -> None:
         self.params = params
+        self.hoist = hoist
         vp = params.vehicle
         fz_f = vp.mass * G * vp.lr / vp.wheelbase
         fz_r = vp.mass * G * vp.lf / vp.wheelbase
@@ -73,6 +80,8 @@ class Body:
     def forces(self, v: float, delta: float) -> Forces:
         """Axle forces, the aligning moment (3.8-3.10: (t_p + t_m)*F_yf / ratio, as
         models.tire.pinion_aligning_moment) and its slope in the rack angle, at the current state."""
+        if self.hoist:
+            return _HOISTED
         m, iz, lf, lr, sf, sr, vmin, fmf, fmr, _ = self._k
         v = v if v > vmin else vmin
         alpha_f = delta - self.beta - lf * self.yaw_rate / v
@@ -94,6 +103,8 @@ class Body:
         """Heun over h.  road0, road1: (v, v_dot, kappa, kappa_rate, bank, ...) at the start
         and the end (hil.road.RoadSample); delta1: the road-wheel angle at the end; f0: forces()
         at the start state (road0's speed, the start angle).  Returns forces() at the end."""
+        if self.hoist:
+            return _HOISTED
         m, iz, lf, lr, sf, sr, vmin, fmf, fmr, mg = self._k
         v0, a0, k0, _, b0 = road0[:5]
         v1, a1, k1, _, b1 = road1[:5]
