@@ -186,8 +186,10 @@ def demo(scenario, ttc, sac, config_path, overrides, seed, json_path, plot_path,
 @click.option("--interface", help="python-can interface (socketcan, virtual, ...); default: the config / python-can's.")
 @click.option("--channel", help="Bus channel, e.g. can0 or vcan0.")
 @click.option("--duration", type=float, help="Stop after this many seconds (default: until SIGINT/SIGTERM).")
+@click.option("--record", "record_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write the whole bus, the service's own frames too, to this candump -L log (docs/replay.md).")
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging.")
-def run(config_path, overrides, interface, channel, duration, verbose) -> None:
+def run(config_path, overrides, interface, channel, duration, record_path, verbose) -> None:
     """The service: read the car's sensors from CAN, run the chain at 100 Hz, send torque requests.
 
     The configuration is --config, else $LATERAL_CAN_CONFIG, else /etc/lateral-can/config.toml
@@ -208,8 +210,26 @@ def run(config_path, overrides, interface, channel, duration, verbose) -> None:
         service = Service(config, lifecycle=lifecycle)
     except Exception as exc:  # a bus that does not open: a clear message, not a trace
         raise click.ClickException(f"cannot start: {exc}") from None
-    asyncio.run(_until_signal(lambda stop: service.run(duration, stop), on_hup=lifecycle.request_reload))
-    service.close()
+    recorder = _recorder(config, record_path) if record_path else None
+
+    async def body(stop):
+        if recorder is None:
+            return await service.run(duration, stop)
+        done = asyncio.Event()
+        task = asyncio.ensure_future(recorder.run(stop=done))
+        try:
+            await service.run(duration, stop)
+        finally:
+            await asyncio.sleep(RECORD_TAIL)      # the final inactive request reaches the log
+            done.set()
+            await task
+
+    try:
+        asyncio.run(_until_signal(body, on_hup=lifecycle.request_reload))
+    finally:
+        service.close()
+        if recorder is not None:
+            _close_recorder(recorder, record_path)
 
 
 @main.command()
@@ -221,8 +241,11 @@ def run(config_path, overrides, interface, channel, duration, verbose) -> None:
 @click.option("--commands/--no-commands", default=True, show_default=True,
               help="Play the driver's engage switch (LATERAL_COMMAND) from the scenario, or leave it to another client.")
 @json_option
+@click.option("--log", "log_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write what is on the bus (the car's frames and every frame it receives) to this candump -L log, "
+                   "times in s from the start.")
 @list_option
-def emulate(scenario, interface, channel, seed, duration, commands, json_path, list_only) -> None:
+def emulate(scenario, interface, channel, seed, duration, commands, json_path, log_path, list_only) -> None:
     """The plant emulator: a car on a bus (sensors out, torque requests in), no controller inside.
 
     With --json it writes the scenario's metrics as the car sees them: its true state, the
@@ -237,8 +260,14 @@ def emulate(scenario, interface, channel, seed, duration, commands, json_path, l
         return _list()
     _logging(False)
     spec = _scenario(scenario)
+    from .record import CandumpWriter
+
+    try:
+        writer = CandumpWriter(log_path, channel=channel) if log_path else None
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--log") from None
     bus = can.Bus(channel=channel, interface=interface)
-    car = BusCar(spec, bus, seed=seed, commands=commands)
+    car = BusCar(spec, bus, seed=seed, commands=commands, tap=writer.write if writer is not None else None)
     length = duration if duration is not None else float(spec["duration"])
     click.echo(f"emulating {spec['name']} on {interface}:{channel} for {length:g} s", err=True)
 
@@ -253,7 +282,11 @@ def emulate(scenario, interface, channel, seed, duration, commands, json_path, l
         asyncio.run(_until_signal(go))
     finally:
         bus.shutdown()
+        if writer is not None:
+            writer.close()
     click.echo(f"sent {car.sent} frames, {car.rejected_requests} torque requests rejected", err=True)
+    if writer is not None:
+        click.echo(f"log: {writer.frames} frames in {log_path}", err=True)
     if json_path and car.log:
         from .sim import metrics_from_car_log
 
@@ -282,8 +315,13 @@ def config_cmd(print_defaults, config_path, overrides) -> None:
               help="Signal map TOML (default: the config's dbc.map, else dbc/lateral_can.map.toml).")
 @click.option("--dbc", "dbc_path", type=click.Path(dir_okay=False, path_type=Path),
               help="DBC file (default: the one the map names).")
-@click.option("--mode", type=click.Choice(["estimate", "shadow"]), default="estimate", show_default=True,
-              help="estimate: estimation only; shadow: the chain as if engaged, beside what the car did.")
+@click.option("--mode", type=click.Choice(["estimate", "shadow", "closed-loop"]), default="estimate", show_default=True,
+              help="estimate: estimation only; shadow: the chain as if engaged, beside what the car did; "
+                   "closed-loop: the controller against the emulator from the log's state at --at.")
+@click.option("--at", "at_s", type=float, default=0.0, show_default=True,
+              help="closed-loop: the time in the log (s from its start) whose state the emulator starts in.")
+@click.option("--for", "for_s", type=float, default=10.0, show_default=True,
+              help="closed-loop: seconds to run from there.")
 @click.option("--engage", type=click.Choice(["angle", "cascade", "log"]), default="angle", show_default=True,
               help="shadow: the mode to engage in (log: the log's own command roles).")
 @click.option("--channel", "channels", multiple=True, metavar="NAME",
@@ -301,8 +339,8 @@ def config_cmd(print_defaults, config_path, overrides) -> None:
 @sac_option
 @config_option
 @set_option
-def replay(log_path, map_path, dbc_path, mode, engage, channels, csv_path, no_csv, parquet_path, json_path, plot_path,
-           ttc, sac, config_path, overrides) -> None:
+def replay(log_path, map_path, dbc_path, mode, at_s, for_s, engage, channels, csv_path, no_csv, parquet_path,
+           json_path, plot_path, ttc, sac, config_path, overrides) -> None:
     """Replay a recorded log (candump -L .log, or any format python-can reads: .asc .blf .csv
     .trc .mf4) through the service's own tick on the log's time; prints a summary."""
     from .can.logs import Log, LogError
@@ -317,6 +355,8 @@ def replay(log_path, map_path, dbc_path, mode, engage, channels, csv_path, no_cs
         db, smap = load(the_map, dbc_path or config.dbc.path)
     except (SignalMapError, OSError) as exc:
         raise click.BadParameter(str(exc), param_hint="--map / --dbc") from None
+    closed = mode == "closed-loop"
+    mode = "estimate" if closed else mode
     try:
         rp = Replay(db, smap, ReplayParams(mode, engage, config.controller.period, config.chain, config.safety))
     except ValueError as exc:
@@ -337,6 +377,8 @@ def replay(log_path, map_path, dbc_path, mode, engage, channels, csv_path, no_cs
         log.check_channels()
     except LogError as exc:
         raise click.BadParameter(str(exc), param_hint="--channel" if "channel" in str(exc) else "LOG") from None
+    if closed:
+        return _closed_loop(result.trace, log_path, at_s, for_s, config, csv_path, no_csv, json_path, plot_path)
     summary = {"log": log_summary(log), **result.summary}
     click.echo(format_summary(summary))
     if not no_csv:
@@ -354,6 +396,137 @@ def replay(log_path, map_path, dbc_path, mode, engage, channels, csv_path, no_cs
         except ImportError:
             raise click.ClickException("plotting needs matplotlib: pip install 'lateral-can[plot]'") from None
         click.echo(f"  plot: {plot_path}")
+
+
+def _closed_loop(trace, log_path: Path, at_s: float, for_s: float, config: ServiceConfig, csv_path, no_csv: bool,
+                 json_path, plot_path) -> None:
+    """replay --mode closed-loop: the emulator started in the log's state (lateral_can.replay_closed)."""
+    from .replay_closed import closed_loop_spec
+    from .replay_report import write_csv
+    from .sim import SimConfig
+    from .sim import run as sim_run
+
+    try:
+        spec = closed_loop_spec(trace, at_s, for_s, log_path.name)
+        from .scenarios import Scenario
+
+        Scenario.from_spec(spec)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--at / --for") from None
+    init = spec["initial"]
+    click.echo(f"closed loop from {log_path.name} at {at_s:g} s ({spec['mode']}): {spec['speed']:.2f} m/s, "
+               f"curvature {spec['curvature']:.5f} 1/m, yaw rate {init['yaw_rate']:.4f} rad/s, "
+               f"steering {math.degrees(init['theta']):.2f} deg"
+               + (f", lateral error {init['e_y']:.3f} m" if "e_y" in init else ""))
+    result = sim_run(spec, SimConfig(chain=config.chain, safety=config.safety, dt=config.controller.period))
+    if not no_csv:
+        csv_path = csv_path or Path(log_path.name + ".closed-loop.csv")
+        write_csv(result.trace, csv_path)
+        click.echo(f"  trace: {csv_path}")
+    _report(result, config, json_path, plot_path, {"log": str(log_path), "at_s": at_s})
+
+
+RECORD_TAIL = 0.05   # s the recorder keeps reading after the service's last frame
+
+
+def _recorder(config: ServiceConfig, path: Path):
+    """A recorder on a bus of its own (no filters: every node's frames) and its candump writer."""
+    from .can.bus import open_bus
+    from .record import BusRecorder, CandumpWriter
+
+    try:
+        writer = CandumpWriter(path, channel=config.bus.channel or None)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="LOG / --record") from None
+    try:
+        bus = open_bus(config.bus)
+    except Exception as exc:  # a bus that does not open: a clear message, not a trace
+        writer.close()
+        raise click.ClickException(f"cannot open the bus to record: {exc}") from None
+    return BusRecorder(bus, writer)
+
+
+def _close_recorder(recorder, path: Path) -> None:
+    recorder.bus.shutdown()
+    recorder.writer.close()
+    click.echo(f"recorded {recorder.writer.frames} frames to {path}", err=True)
+
+
+@main.command()
+@click.argument("log_path", metavar="LOG", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--interface", help="python-can interface (socketcan, virtual, ...); default: the config / python-can's.")
+@click.option("--channel", help="Bus channel, e.g. can0 or vcan0.")
+@click.option("--duration", type=click.FloatRange(min=0.0, min_open=True),
+              help="Stop after this many seconds (default: until SIGINT/SIGTERM).")
+@config_option
+@set_option
+def record(log_path, interface, channel, duration, config_path, overrides) -> None:
+    """Write every frame on the bus to LOG as candump -L (replay it with `lateral-can replay`).
+
+    The bus is the config's [bus] (as for `run`) unless --interface/--channel say otherwise.
+    To record a session of the service with its own frames, `lateral-can run --record LOG`."""
+    config = _with_bus(_config(service_config_path(config_path, os.environ), overrides), interface, channel)
+    recorder = _recorder(config, log_path)
+    click.echo(f"recording {config.bus.interface or 'default'}:{config.bus.channel or 'default'} to {log_path}",
+               err=True)
+    try:
+        asyncio.run(_until_signal(lambda stop: recorder.run(duration, stop)))
+    finally:
+        _close_recorder(recorder, log_path)
+
+
+@main.command()
+@click.argument("log_paths", metavar="LOG...", nargs=-1, required=True,
+                type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--map", "map_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Signal map TOML (default: the config's dbc.map, else dbc/lateral_can.map.toml).")
+@click.option("--dbc", "dbc_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="DBC file (default: the one the map names).")
+@click.option("--channel", "channels", multiple=True, metavar="NAME", help="Only this channel of the logs (repeatable).")
+@click.option("-o", "--output", "output", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the parameter file here (default: print it).")
+@config_option
+@set_option
+def identify(log_paths, map_path, dbc_path, channels, output, config_path, overrides) -> None:
+    """Identify model parameters from logs and write them as a config file (--config of run, sim, demo).
+
+    Each LOG is what its speed says: a hoist sweep (never above 0.5 m/s, e.g. `lateral-can
+    emulate --scenario eps-sweep --log sweep.log`) gives the EPS's J, b, F; a drive gives the
+    curvature -> steer transfer function per speed bin and the effective steering ratio."""
+    from .can.codec import Codec
+    from .can.logs import LogError
+    from .can.signal_map import SignalMapError
+    from .identify import CurvatureIdentification, identify_log, parameter_file
+    from .replay import load
+    from .service import map_path as config_map_path
+
+    config = _config(service_config_path(config_path, os.environ), overrides)
+    try:
+        db, smap = load(map_path or config_map_path(config), dbc_path or config.dbc.path)
+    except (SignalMapError, OSError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--map / --dbc") from None
+    eps = curvature = None
+    eps_log = drive_log = None
+    for path in log_paths:
+        try:
+            found = identify_log(path, Codec(db, smap), config.chain.vehicle, channels=channels or None)
+        except (LogError, ValueError) as exc:
+            raise click.BadParameter(f"{path}: {exc}" if str(path) not in str(exc) else str(exc),
+                                     param_hint="LOG") from None
+        if isinstance(found, CurvatureIdentification):
+            curvature, drive_log = found, path.name
+            click.echo(f"{path.name}: drive, {len(found.bins)} speed bin(s), effective steering ratio "
+                       f"{found.steering_ratio:.3f}", err=True)
+        else:
+            eps, eps_log = found, path.name
+            click.echo(f"{path.name}: hoist sweep, J = {found.inertia:.5g} kg m^2, b = {found.damping:.5g} N m s/rad, "
+                       f"F = {found.friction:.4g} N m ({found.samples_used} samples)", err=True)
+    text = parameter_file(eps, eps_log, curvature, drive_log, config.chain.vehicle)
+    if output:
+        output.write_text(text)
+        click.echo(f"parameters: {output}", err=True)
+    else:
+        click.echo(text, nl=False)
 
 
 def _with_bus(config: ServiceConfig, interface: str | None, channel: str | None) -> ServiceConfig:
