@@ -87,64 +87,27 @@ def test_ford_map_speed_is_the_rear_wheels_mean_times_0_325():
 
 # ---- a step-locked demo recorded from the bus, then replayed
 
-import asyncio
 import json
-import os
 
 import numpy as np
+from bus_session import record_demo
 from click.testing import CliRunner
 
-from hil import scenario as hil_scenario
-from hil.bus_car import BusCar
 from lateral_can.can.logs import Log
 from lateral_can.cli import main
 from lateral_can.config import default_config
 from lateral_can.controller import Controller
 from lateral_can.replay import TIME_RESOLUTION, Replay, ReplayParams, load
 from lateral_can.safety.plausibility import PlausibilityMonitor, PlausibilityParams
-from lateral_can.scheduler import ManualClock
-from lateral_can.service import DEFAULT_MAP, Service
+from lateral_can.service import DEFAULT_MAP
 
 DEMO_S = 3.0
-
-
-def record_demo(path: Path, name: str = "ttc-ramp-0.003", duration: float = DEMO_S) -> list:
-    """The emulated car and the service step-locked on a virtual bus, and a third bus that
-    writes every frame (the car's and the service's) as candump -L with the time the service
-    decoded it (the tick's, with repr digits: the log's time is the service's to the bit).
-    Returns the service's (t, TickResult) per tick."""
-    spec = hil_scenario.load(name)
-    spec["duration"] = duration
-    channel = f"test-replay-{os.getpid()}-{path.name}"
-    car_bus, svc_bus, rec_bus = (can.Bus(channel, interface="virtual") for _ in range(3))
-    clock = ManualClock()
-    car = BusCar(spec, car_bus)
-    lines, live = [], []
-
-    def on_tick(tick, r):
-        while (msg := rec_bus.recv(timeout=0.0)) is not None:
-            lines.append(f"({tick.wakeup!r}) vcan0 {msg.arbitration_id:03X}#{msg.data.hex().upper()}\n")
-        live.append((tick.wakeup, r))
-
-    service = Service(default_config(), bus=svc_bus, timer=clock, poll=True, on_tick=on_tick)
-
-    async def run():
-        tasks = [clock.spawn(car.run(clock, duration, poll=True)), clock.spawn(service.run(duration))]
-        await clock.advance_to(duration + 0.05)
-        await asyncio.gather(*tasks)
-
-    asyncio.run(run())
-    service.close()
-    car_bus.shutdown()
-    rec_bus.shutdown()
-    path.write_text("".join(lines))
-    return live
 
 
 @pytest.fixture(scope="module")
 def demo_log(tmp_path_factory):
     path = tmp_path_factory.mktemp("demo") / "demo.log"
-    return path, record_demo(path)
+    return path, record_demo(path, duration=DEMO_S)
 
 
 def replay_ticks(path: Path, params: ReplayParams, map_path: Path = DEFAULT_MAP):
