@@ -86,16 +86,19 @@ class CurvatureIdentification(NamedTuple):
 def role_series(path: str | Path, codec: Codec, roles: Iterable[str],
                 channels: Iterable[str] | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per role, (times, SI values) of every accepted frame that carried it (the codec's checks)."""
-    store = codec.store
+    store, smap = codec.store, codec.map
     wanted = [r for r in roles if r in store.index]
     out: dict[str, tuple[list, list]] = {r: ([], []) for r in wanted}
+    by_id: dict[int, list[str]] = {}
+    for r in wanted:
+        by_id.setdefault(smap.messages[smap.roles[r].message].frame_id, []).append(r)
     decode = codec.decode
-    log = Log(path, channels=list(channels) if channels else None, ids=codec.ids)
+    log = Log(path, channels=list(channels) if channels else None, ids=set(by_id))
     for frame in log:
         ts = frame.timestamp
         if decode(frame, ts).accepted:
-            for r in wanted:
-                if store.time(r) == ts:
+            for r in by_id.get(frame.arbitration_id, ()):
+                if store.time(r) == ts:         # not a value the codec dropped (range, non-finite)
                     t, v = out[r]
                     t.append(ts)
                     v.append(store.value(r))
