@@ -8,8 +8,11 @@ without a road model:
 
 - speed: the speed role (the EKF's speed where the role is stale); constant.
 - curvature: path_curvature where the map has it, else the driven curvature r/v; constant.
-- initial state: yaw_rate, theta (the steering-wheel angle), beta (EKF), and, where the
-  map has the path roles, e_y and e_psi (path_lat_error, path_heading_error).
+- initial state: yaw_rate, theta (the steering-wheel angle), beta (the EKF's, 0 when the
+  EKF is not valid or the safety layer reports a fault at that tick), and, where the
+  map has the path roles, e_y and e_psi (path_lat_error, path_heading_error).  A yaw
+  rate the plausibility monitor flags at that tick (the Ford Fusion's) is replaced by
+  lat_accel/v, the steady-cornering a_y = v*r.
 - mode: cascade where the map has the path roles (lateral error, heading error,
   curvature), else angle mode holding the logged steering-wheel angle.
 
@@ -26,10 +29,13 @@ from typing import Any
 
 import numpy as np
 
+from .safety.plausibility import ROLES as PLAUSIBILITY_ROLES
+
 __all__ = ["PATH_ROLES", "closed_loop_spec", "start_index"]
 
 PATH_ROLES = ("path_lat_error", "path_heading_error", "path_curvature")
 MIN_SPEED = 1.0      # m/s: below it there is no curvature r/v and nothing to steer
+_YAW_BIT = 1 << PLAUSIBILITY_ROLES.index("yaw_rate")
 
 
 def start_index(trace: Mapping[str, np.ndarray], at: float) -> int:
@@ -53,12 +59,15 @@ def closed_loop_spec(trace: Mapping[str, np.ndarray], at: float, duration: float
     if not math.isfinite(speed):
         speed = _value(trace, "speed_est", k)
     yaw_rate, theta, beta = (_value(trace, r, k) for r in ("yaw_rate", "steer_angle", "beta"))
+    if int(trace["implausible"][k]) & _YAW_BIT and speed >= MIN_SPEED:
+        yaw_rate = _value(trace, "lat_accel", k) / speed
     missing = [r for r, x in (("speed", speed), ("yaw_rate", yaw_rate), ("steer_angle", theta)) if not math.isfinite(x)]
     if missing:
         raise ValueError(f"at {at:g} s the log has no fresh {', '.join(missing)}: choose another --at")
     if speed < MIN_SPEED:
         raise ValueError(f"at {at:g} s the car drives {speed:.2f} m/s: closed loop needs at least {MIN_SPEED:g} m/s")
-    initial = {"yaw_rate": yaw_rate, "theta": theta, "beta": beta if math.isfinite(beta) else 0.0}
+    trusted = math.isfinite(beta) and trace["ekf_valid"][k] > 0.5 and trace["faults"][k] == 0.0
+    initial = {"yaw_rate": yaw_rate, "theta": theta, "beta": beta if trusted else 0.0}
     path = {r: _value(trace, r, k) for r in PATH_ROLES}
     t_log = float(trace["t"][k])
     spec: dict[str, Any] = {

@@ -349,3 +349,79 @@ def test_plot_is_written(tmp_path, demo_log):
     r = CliRunner().invoke(main, ["replay", str(path), "--no-csv", "--mode", "shadow", "--plot", str(png)])
     assert r.exit_code == 0, r.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+# ---- closed loop against the emulator from a logged state
+
+from bus_session import record_car
+
+from lateral_can.replay_closed import closed_loop_spec
+from lateral_can.sim import SimConfig, run as sim_run
+
+
+@pytest.fixture(scope="module")
+def car_log(tmp_path_factory):
+    """ttc-ramp-0.003 for 3 s with the service, logged by the car (its truth every 10 ms beside)."""
+    path = tmp_path_factory.mktemp("closed") / "drive.log"
+    car = record_car(path, "ttc-ramp-0.003", duration=3.0, service=True)
+    db, smap = load(DEFAULT_MAP)
+    rp = Replay(db, smap)
+    return path, car, rp.run(Log(path, ids=rp.ids)).trace
+
+
+def test_closed_loop_starts_where_the_log_was(car_log):
+    _, car, tr = car_log
+    k = 250                                               # 2.5 s: in the ramp into the curve
+    spec = closed_loop_spec(tr, 2.5, 2.0, "drive.log")
+    assert spec["mode"] == "cascade" and spec["name"] == "drive.log@2.5s"
+    assert spec["speed"] == tr["speed"][k] and spec["curvature"] == tr["path_curvature"][k]
+    sim = sim_run(spec, SimConfig())
+    x = sim.trace
+    # the emulator's first tick is the log's state, exactly
+    for col, role in (("v", "speed"), ("yaw_rate", "yaw_rate"), ("theta", "steer_angle"), ("e_y", "path_lat_error"),
+                      ("e_psi", "path_heading_error"), ("kappa", "path_curvature")):
+        assert x[col][0] == tr[role][k], col
+    # and the log's state is the car's at 2.5 s, within what the sensors add (noise, bias,
+    # resolution; the path camera's 20 Hz hold)
+    truth = next(s for t, s, *_ in car.log if abs(t - 2.5) < 1e-9)
+    assert abs(x["v"][0] - truth.v) < 0.08
+    assert abs(x["yaw_rate"][0] - truth.yaw_rate) < 0.008
+    assert abs(x["theta"][0] - truth.theta) < math.radians(0.15)
+    assert abs(x["e_y"][0] - truth.e_y) < 0.02 and abs(x["kappa"][0] - truth.kappa) < 1e-4
+    # from there the controller engages and holds the curve
+    assert sim.metrics["disengaged_s"] == 0.0 and sim.metrics["lat_err_max_m"] < 0.05
+
+
+def test_closed_loop_from_a_map_without_path_roles_holds_the_logged_angle():
+    """The Ford Fusion: no path roles, so angle mode at the logged steering-wheel angle; its yaw
+    rate is flagged implausible, so the start's yaw rate is lat_accel/v, and beta 0 (the EKF faulted)."""
+    if not FORD_LOGS:
+        pytest.skip("no ../shared/data/ford_fusion logs")
+    db, smap = load(FORD_MAP)
+    rp = Replay(db, smap)
+    tr = rp.run(Log(FORD_LOGS[0].parent / "car_60km.log", ids=rp.ids)).trace
+    spec = closed_loop_spec(tr, 5.0, 2.0, "car_60km.log")
+    k = 500
+    assert spec["mode"] == "angle" and spec["angle_deg"] == pytest.approx(math.degrees(tr["steer_angle"][k]))
+    assert int(tr["implausible"][k]) & 1
+    assert spec["initial"]["yaw_rate"] == tr["lat_accel"][k] / tr["speed"][k] and spec["initial"]["beta"] == 0.0
+    sim = sim_run(spec, SimConfig())
+    assert sim.metrics["disengaged_s"] == 0.0 and sim.metrics["steer_err_final_deg"] < 0.2
+
+
+def test_cli_closed_loop_and_its_errors(tmp_path, car_log):
+    path, _, _ = car_log
+    js = tmp_path / "c.json"
+    r = CliRunner().invoke(main, ["replay", str(path), "--mode", "closed-loop", "--at", "2.5", "--for", "2",
+                                  "--csv", str(tmp_path / "c.csv"), "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    assert "closed loop from drive.log at 2.5 s (cascade): 19.99 m/s, curvature 0.00039 1/m" in r.output
+    assert "PASSED" in r.output
+    s = json.loads(js.read_text())
+    assert s["at_s"] == 2.5 and s["ticks"] == 200 and s["disengaged_s"] == 0.0
+    assert len((tmp_path / "c.csv").read_text().splitlines()) == 201
+    for args, text in ((["--at", "99"], "--at 99 s is outside the log (0 to 3 s)"),
+                       (["--at", "0"], "at 0 s the log has no fresh"),
+                       (["--at", "1", "--for", "0"], "closed-loop duration must be in (0, 3600) s")):
+        r = CliRunner().invoke(main, ["replay", str(path), "--mode", "closed-loop", "--no-csv", *args])
+        assert r.exit_code == 2 and text in r.output and "Traceback" not in r.output, r.output
