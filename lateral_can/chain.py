@@ -4,7 +4,7 @@
            --> SMO (pinion angle, rate, lumped load torque)      4.2.1
            --> path predictor (camera frames -> 100 Hz)  [cascade]
            --> TTC (path errors -> road-wheel angle)  [cascade]  5
-           --> reference shaping (theta_r, theta_r', theta_r'')
+           --> reference shaping (theta_r, theta_r', theta_r''; angle mode: its own bandwidth)
            --> lateral limits (ISO 11270 on the commanded path [cascade]; angle and rate [both])
            --> SAC (pinion angle -> pinion torque)    [angle, cascade]  4
            --> torque clamp to the EPS limit (the safety supervisor's gate follows)
@@ -143,6 +143,7 @@ class Chain:
         self.ttc = ttc_cls(params.ttc_params or ttc_params(), params.vehicle)
         self.sac = sac_cls(params.sac_params or sac_params(), params.eps)
         self.reference = ReferenceFilter(params.reference)
+        self.angle_reference = ReferenceFilter(params.reference, params.reference.angle_bandwidth)
         self.path = PathPredictor(params.path)
         self.limiter = LateralLimiter(params.lateral_limits, params.vehicle)
         self.angle_limiter = LateralLimiter(
@@ -155,8 +156,8 @@ class Chain:
         self.merge = MergePath(params.merge)
 
     def reset(self) -> None:
-        for block in (self.ekf, self.smo, self.ttc, self.sac, self.reference, self.path, self.limiter,
-                      self.angle_limiter, self.merge):
+        for block in (self.ekf, self.smo, self.ttc, self.sac, self.reference, self.angle_reference, self.path,
+                      self.limiter, self.angle_limiter, self.merge):
             block.reset()
         self._mode = Mode.OFF
 
@@ -170,7 +171,7 @@ class Chain:
         entered = mode != self._mode
         if entered:
             start = obs[0] if obs[3] else steer_angle
-            self.reference.reset(start)
+            (self.reference if mode == _CASCADE else self.angle_reference).reset(start)
             self.limiter.reset(start)
             self.angle_limiter.reset(start)
             self._mode = mode
@@ -193,7 +194,7 @@ class Chain:
         else:
             ttc, delta_des, valid, kappa_est = None, NAN, True, NAN
             target = angle_target
-        ref = self.reference.step(dt, target)
+        ref = (self.reference if mode == _CASCADE else self.angle_reference).step(dt, target)
         limiter = self.limiter if mode == _CASCADE else self.angle_limiter
         previous = limiter.theta
         theta_ref = ref[0]

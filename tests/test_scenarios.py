@@ -46,9 +46,13 @@ def test_sim_and_demo_agree(name):
     within 0.1 deg, the lateral error traces within 2 mm."""
     a, b = run(load(name), SimConfig()), demo(name)
     for key, rel in (("steer_err_rms_deg", 0.05), ("torque_tv_nm_per_s", 0.05), ("lat_err_max_m", 0.10),
-                     ("overshoot_pct", 0.05), ("curvature_est_err_pct", 0.2)):
+                     ("curvature_est_err_pct", 0.2)):
         x, y = a.metrics[key], b.metrics[key]
         assert (math.isnan(x) and math.isnan(y)) or y == pytest.approx(x, rel=rel), key
+    # percentage points: the square wave's overshoot is 0.4 % (sim) and 0.0 % (demo) since angle
+    # mode's 20 rad/s reference (docs/paper_results.md); 0.6 was 5 % of the former 12 %
+    x, y = a.metrics["overshoot_pct"], b.metrics["overshoot_pct"]
+    assert (math.isnan(x) and math.isnan(y)) or y == pytest.approx(x, abs=0.6)
     assert b.metrics["bank_err_max_deg"] == pytest.approx(a.metrics["bank_err_max_deg"], abs=0.2)
     if a.scenario.mode == "cascade":
         assert np.abs(a.trace["e_y"] - b.trace["e_y"]).max() <= 0.005

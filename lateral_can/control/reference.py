@@ -8,6 +8,14 @@ derivatives.  A critically damped second-order filter
 turns a raw target (a step, or a TTC's output at 100 Hz) into a smooth
 (theta_r, theta_r', theta_r'') with bounded rate and acceleration.  It is
 integrated exactly over each step (zero-order hold on u).
+
+Two bandwidths: the cascade's (inside the TTC loop: its lag costs the path loop's phase
+margin) and angle mode's (an explicit angle request, a step from a driver-assist function
+or a signal generator, with no loop around it).  A 30 rad/s filter asks the EPS for a
+step faster than its torque path (10 ms delay, 20 ms lag, 500 N m/s gradient) delivers:
+the 18 deg square wave overshoots 11-12 %; at 20 rad/s 0.4 %, with the same 0.09 s rise
+(the torque gradient sets it).  The cascade keeps 30 rad/s: at 25 or 20 rad/s the 9 m/s
+lane of bank-lanes loses stability (0.75 m, 2.2 m off).  docs/paper_results.md.
 """
 
 from __future__ import annotations
@@ -23,10 +31,13 @@ from ..numeric import isfinite, new_tuple
 class ReferenceParams:
     bandwidth: float = 30.0     # w, rad/s: 10-90 % rise time 3.36/w = 0.11 s
     max_rate: float = 12.0      # rad/s, bound on theta_r' (the EPS reaches about 11 rad/s)
+    angle_bandwidth: float = 20.0   # w in angle mode, rad/s (module doc)
 
     def __post_init__(self) -> None:
-        if not (isfinite(self.bandwidth) and self.bandwidth > 0.0 and isfinite(self.max_rate) and self.max_rate > 0.0):
-            raise ValueError("reference.bandwidth and reference.max_rate must be positive")
+        for name in ("bandwidth", "max_rate", "angle_bandwidth"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and isfinite(value) and value > 0.0):
+                raise ValueError(f"reference.{name} must be positive, got {value!r}")
 
 
 class Reference(NamedTuple):
@@ -36,8 +47,12 @@ class Reference(NamedTuple):
 
 
 class ReferenceFilter:
-    def __init__(self, params: ReferenceParams = ReferenceParams()) -> None:
+    """`bandwidth`: the w to use (default params.bandwidth; the chain's angle mode passes
+    params.angle_bandwidth)."""
+
+    def __init__(self, params: ReferenceParams = ReferenceParams(), bandwidth: float | None = None) -> None:
         self.params = params
+        self.bandwidth = params.bandwidth if bandwidth is None else bandwidth
         self._dt = -1.0
         self.reset()
 
@@ -46,7 +61,7 @@ class ReferenceFilter:
         self.rate = 0.0
 
     def _discretise(self, dt: float) -> None:
-        w = self.params.bandwidth
+        w = self.bandwidth
         e = math.exp(-w * dt)
         # Phi = exp(A dt) for A = [[0, 1], [-w^2, -2w]], Gamma = (integral of exp(A s) ds) [0, w^2]';
         # shift invariance (Phi11 + Gamma1 = 1, Phi21 + Gamma2 = 0) lets the step use u - theta_r.
