@@ -33,7 +33,9 @@ from hil.plant import EmulatorParams
 from . import perturb, scenarios
 from .chain import SACS, TTCS, ChainParams
 from .config import load_config
+from .models.vehicle import G
 from .safety.supervisor import SafetyParams
+from .scenarios import Scenario
 from .sim import SimConfig, SimResult, run
 
 DEG = 180.0 / math.pi
@@ -42,7 +44,8 @@ DEFAULT_SPEEDS = (10.0, 20.0, 30.0)
 ID_KEYS = ("case", "scenario", "mode", "speed_mps", "ttc", "sac", "perturbation", "seed")
 FIGURE_KEYS = ("lat_err_rms_m", "lat_err_max_m", "heading_err_rms_deg", "steer_err_rms_deg", "torque_tv_nm_per_s",
                "peak_lat_accel_mps2", "peak_lat_jerk_mps3")
-ROW_KEYS = (*ID_KEYS, *FIGURE_KEYS, "passed", "failed", "wall_s")
+DEMAND_KEYS = ("road_lat_accel_mps2", "road_lat_jerk_mps3", "within_limits")
+ROW_KEYS = (*ID_KEYS, *FIGURE_KEYS, *DEMAND_KEYS, "passed", "failed", "wall_s")
 Row = dict[str, Any]
 
 
@@ -188,6 +191,29 @@ def figures(result: SimResult) -> dict[str, float]:
     }
 
 
+def road_demand(spec: Mapping, dt: float = 0.01) -> tuple[float, float]:
+    """What the path asks of the car in cascade mode, from the scenario's profiles: the peak
+    felt lateral acceleration a = v^2*kappa - g*sin(bank) (the lateral limiter's a,
+    safety/lateral_limits.py) and the peak of its rate, m/s^2 and m/s^3 (NaN in angle mode)."""
+    sc = Scenario.from_spec(spec)
+    if sc.mode != "cascade":
+        return math.nan, math.nan
+    t = np.arange(0.0, sc.duration, dt)
+    v = np.array([sc.speed(x)[0] for x in t])
+    kappa = np.array([sc.curvature(x)[0] for x in t])
+    bank = np.array([sc.bank(x)[0] for x in t])
+    a = v * v * kappa - G * np.sin(bank)
+    rate = np.gradient(a, t) if len(t) > 1 else np.zeros(1)
+    return float(np.max(np.abs(a))), float(np.max(np.abs(rate)))
+
+
+def within_limits(case: Case, demand: tuple[float, float]) -> bool:
+    """False when the path needs more than the case's lateral limits allow (ISO 11270: the
+    chain cuts the command, so no controller can follow it); True in angle mode."""
+    limits = case.chain.lateral_limits
+    return not (demand[0] > limits.max_lat_accel or demand[1] > limits.max_lat_jerk)
+
+
 # ---------------------------------------------------------------- running
 
 
@@ -197,9 +223,12 @@ def run_case(case: Case) -> Row:
     result = run(case.spec, case.sim_config())
     wall = time.perf_counter() - t0
     failed = [k for k, bound in result.scenario.criteria.items() if not (result.metrics.get(k, math.nan) <= bound)]
+    demand = road_demand(case.spec, case.dt)
     return {"case": case.name, "scenario": case.scenario, "mode": case.mode,
             "speed_mps": case.speed, "ttc": case.ttc, "sac": case.sac,
             "perturbation": case.perturbation, "seed": case.seed, **figures(result),
+            "road_lat_accel_mps2": demand[0], "road_lat_jerk_mps3": demand[1],
+            "within_limits": within_limits(case, demand),
             "passed": not failed, "failed": " ".join(failed), "wall_s": wall}
 
 

@@ -1,9 +1,11 @@
 """A sweep's rows as files: results.csv, results.md (the rows and two summaries) and PNG plots.
 
-Summaries (over the nominal rows where the sweep has them):
+Summaries, over the cases whose path is within the lateral limits (`within_limits`: beyond
+them the chain cuts every controller's command alike, and those cases would swamp the means):
 
-- per controller pair and speed: the mean over the scenarios of each figure, and the share
-  of cases that met their scenario's criteria;
+- per controller pair and speed, over the nominal rows (all rows if the sweep has none): the
+  mean over the scenarios of each figure, and the share of cases that met their scenario's
+  criteria;
 - robustness: per controller pair and perturbation, the tracking error as a ratio to the
   same case without the perturbation (same scenario, speed and pair): lateral error RMS in
   cascade scenarios, steering error RMS in angle scenarios; the mean of the ratios over
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .compare import FIGURE_KEYS, ROW_KEYS, Row
+from .compare import DEMAND_KEYS, FIGURE_KEYS, ROW_KEYS, Row
 
 NOMINAL = "nominal"
 _LABELS = {
@@ -55,10 +57,11 @@ def read_csv(path: Path) -> list[Row]:
     with path.open(newline="") as f:
         for rec in csv.DictReader(f):
             row: Row = dict(rec)
-            for k in (*FIGURE_KEYS, "speed_mps", "wall_s"):
+            for k in (*FIGURE_KEYS, *DEMAND_KEYS[:2], "speed_mps", "wall_s"):
                 row[k] = float(rec[k])
             row["seed"] = int(rec["seed"])
             row["passed"] = rec["passed"] == "True"
+            row["within_limits"] = rec["within_limits"] == "True"
             out.append(row)
     return out
 
@@ -84,8 +87,9 @@ def _nanmean(values: Sequence[float]) -> float:
 
 def pair_summary(rows: Sequence[Row]) -> list[tuple]:
     """(pair, speed, n cases, mean of each figure, share passed) per pair and speed, over the
-    nominal rows (every row if the sweep has no nominal ones)."""
+    nominal rows (every row if the sweep has no nominal ones) within the lateral limits."""
     chosen = [r for r in rows if r["perturbation"] == NOMINAL] or list(rows)
+    chosen = [r for r in chosen if r["within_limits"]]
     groups: dict[tuple[str, float], list[Row]] = defaultdict(list)
     for r in chosen:
         groups[pair(r), r["speed_mps"]].append(r)
@@ -96,9 +100,10 @@ def pair_summary(rows: Sequence[Row]) -> list[tuple]:
 
 def robustness(rows: Sequence[Row]) -> dict[tuple[str, str], tuple[float, float]]:
     """(pair, perturbation) -> (mean, max) over scenarios and speeds of the tracking error's
-    ratio to the nominal case (only cases whose nominal is in the sweep and finite > 0)."""
+    ratio to the nominal case (only cases within the lateral limits whose nominal is in the
+    sweep and finite > 0)."""
     nominal = {(r["scenario"], r["speed_mps"], pair(r)): r[tracking_key(r)] for r in rows
-               if r["perturbation"] == NOMINAL}
+               if r["perturbation"] == NOMINAL and r["within_limits"]}
     ratios: dict[tuple[str, str], list[float]] = defaultdict(list)
     for r in rows:
         base = nominal.get((r["scenario"], r["speed_mps"], pair(r)))
@@ -111,10 +116,16 @@ def markdown(rows: Sequence[Row], title: str = "Controller comparison", cases: b
     """The summaries and (with `cases`) the table of every case."""
     pairs = list(dict.fromkeys(pair(r) for r in rows))
     perts = list(dict.fromkeys(r["perturbation"] for r in rows if r["perturbation"] != NOMINAL))
+    beyond = sorted({f"{r['scenario']} at {r['speed_mps']:g} m/s ({r['road_lat_accel_mps2']:.2g} m/s², "
+                     f"{r['road_lat_jerk_mps3']:.2g} m/s³)" for r in rows if not r["within_limits"]})
     parts = [f"# {title}", "", f"{len(rows)} cases.", ""]
+    if beyond:
+        parts += [f"Beyond the lateral limits (the path's felt acceleration or its rate; these cases are in "
+                  f"the table of cases, not in the summaries): {'; '.join(beyond)}.", ""]
     parts += ["## Controller pairs", "",
-              "Mean over the scenarios" + (" (nominal cases)" if any(r["perturbation"] == NOMINAL for r in rows)
-                                           else " (all cases)") + "; lateral and heading figures are cascade only.",
+              "Mean over the scenarios within the lateral limits"
+              + (" (nominal cases)" if any(r["perturbation"] == NOMINAL for r in rows) else " (all cases)")
+              + "; lateral and heading figures are cascade only.",
               "", _table(["pair", "speed m/s", "cases", *(_LABELS[k] for k in FIGURE_KEYS), "passed"],
                          ((p, s, n, *vals[:-1], f"{vals[-1]:.0%}") for p, s, n, *vals in pair_summary(rows))), ""]
     rob = robustness(rows)
@@ -129,9 +140,10 @@ def markdown(rows: Sequence[Row], title: str = "Controller comparison", cases: b
         return "\n".join(parts)
     parts += ["## Cases", "",
               _table(["scenario", "speed m/s", "ttc", "sac", "perturbation", "seed",
-                      *(_LABELS[k] for k in FIGURE_KEYS), "passed", "wall s"],
+                      *(_LABELS[k] for k in FIGURE_KEYS), "road a_y m/s²", "within limits", "passed", "wall s"],
                      ((r["scenario"], r["speed_mps"], r["ttc"] or "–", r["sac"], r["perturbation"], r["seed"],
-                       *(r[k] for k in FIGURE_KEYS), r["passed"], r["wall_s"]) for r in rows)), ""]
+                       *(r[k] for k in FIGURE_KEYS), r["road_lat_accel_mps2"], "yes" if r["within_limits"] else "no",
+                       r["passed"], r["wall_s"]) for r in rows)), ""]
     return "\n".join(parts)
 
 

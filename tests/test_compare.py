@@ -186,6 +186,18 @@ def test_lateral_acceleration_and_jerk_from_the_trace():
     assert np.allclose(compare.lateral_jerk(tr), 0.1, atol=1e-9)
 
 
+def test_road_demand_is_the_felt_acceleration_the_path_asks_for():
+    sine = compare.with_speed(scenarios.load("ttc-sine-0.01"), 20.0)
+    a, rate = compare.road_demand(sine)
+    assert a == pytest.approx(400.0 * 0.01, rel=1e-4) and rate == pytest.approx(400.0 * 0.01 * 2 * math.pi / 10, rel=1e-3)
+    case = compare.build_cases(["ttc-sine-0.01"], ["abs"], ["vg_smc"], [10, 20])
+    assert [compare.within_limits(c, compare.road_demand(c.spec)) for c in case] == [True, False]   # 1 and 4 m/s^2
+    bank = compare.with_speed(scenarios.load("bank-13-19"), 20.0)     # 0.0066 1/m on 13 deg, 0.0087 on 19 deg
+    felt = [abs(400 * k - 9.80665 * math.sin(math.radians(d))) for k, d in ((0.0066, 13.0), (0.0087, 19.0))]
+    assert compare.road_demand(bank)[0] == pytest.approx(max(felt), rel=1e-3)
+    assert all(math.isnan(x) for x in compare.road_demand(scenarios.load(STEP)))
+
+
 # ---------------------------------------------------------------- files
 
 
@@ -208,11 +220,15 @@ def test_csv_round_trip_and_markdown_tables(serial_rows, tmp_path):
     assert len(case_lines) == len(serial_rows)
 
 
-def test_robustness_ratios_are_to_the_same_case_nominal():
+def test_summaries_leave_out_paths_beyond_the_lateral_limits():
     rows = [{"scenario": s, "speed_mps": 20.0, "mode": "cascade", "ttc": "abs", "sac": "pid", "perturbation": p,
-             "lat_err_rms_m": v} for s, p, v in (("a", "nominal", 0.1), ("a", "x", 0.2), ("b", "nominal", 0.4),
-                                                  ("b", "x", 0.2), ("c", "x", 9.0))]
-    assert compare_report.robustness(rows) == {("abs+pid", "x"): (pytest.approx(1.25), 2.0)}
+             "lat_err_rms_m": v, "within_limits": s != "d", "passed": True,
+             **{k: 1.0 for k in compare.FIGURE_KEYS if k != "lat_err_rms_m"}}
+            for s, p, v in (("a", "nominal", 0.1), ("a", "x", 0.2), ("b", "nominal", 0.4), ("b", "x", 0.2),
+                            ("c", "x", 9.0), ("d", "nominal", 30.0), ("d", "x", 90.0))]
+    assert compare_report.robustness(rows) == {("abs+pid", "x"): (pytest.approx(1.25), 2.0)}   # a: 2, b: 0.5
+    (summary,) = compare_report.pair_summary(rows)
+    assert summary[:4] == ("abs+pid", 20.0, 2, pytest.approx(0.25))                           # a and b nominal
 
 
 # ---------------------------------------------------------------- the command
