@@ -158,6 +158,11 @@ class Lifecycle:
     def stopping(self, service: Service) -> None:
         self.notifier.notify("STOPPING=1", f"STATUS=stopping after {self.ticks} ticks")
 
+    @property
+    def saving(self) -> bool:
+        """A periodic write of the learned state is in flight (in a worker thread)."""
+        return self._writing is not None and not self._writing.done()
+
     async def finish(self, service: Service) -> None:
         """After the last frame: wait for a periodic write in flight, then save the learned state."""
         if self._writing is not None:
@@ -251,8 +256,9 @@ class Lifecycle:
             return
         if self._next_save is None:
             self._next_save = t + self.save_every
-        elif t >= self._next_save and (self._writing is None or self._writing.done()):
-            self._next_save = t + self.save_every
+        elif t >= self._next_save - _EPS and (self._writing is None or self._writing.done()):
+            while self._next_save <= t + _EPS:    # the cadence holds when a write in flight delayed this one
+                self._next_save += self.save_every
             if not learning_blocks(service.chain):
                 return
             data = self.store.snapshot(service.chain)

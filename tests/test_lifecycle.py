@@ -180,14 +180,19 @@ def test_periodic_saves_while_running(tmp_path):
     rig.lifecycle.store, rig.lifecycle.save_every = StateStore(tmp_path / "state"), 0.2
 
     async def go():
-        await rig.ticks(101)
+        for _ in range(101):       # the schedule is the point, not the disk: each write lands before the next tick
+            await rig.ticks(1)
+            for _ in range(5000):
+                if not rig.lifecycle.saving:
+                    break
+                await asyncio.sleep(0.001)
         await rig.lifecycle.finish(rig.service)
 
     try:
         asyncio.run(go())
     finally:
         rig.close()
-    assert rig.lifecycle.store.saves == 4 + 1, "at 0.4, 0.6, 0.8, 1.0 s (the first period starts at the first tick) and at the end"
+    assert rig.lifecycle.store.saves == 5 + 1, "at 0.2, 0.4, 0.6, 0.8, 1.0 s (a period from the first tick) and at the end"
 
 
 # ---------------------------------------------------------------- learned state across a restart
