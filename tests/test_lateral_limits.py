@@ -29,7 +29,7 @@ SS = SteadyStateGains(CAR)
 RATIO = CAR.steering_ratio
 L_MAX = LateralLimits()
 ISO = int(Limit.LAT_ACCEL | Limit.LAT_JERK)
-CASCADE = [n for n in names() if load(n)["mode"] == "cascade"]
+CASCADE = [n for n in names() if load(n)["mode"] == "cascade" and not load(n).get("hoist")]   # a hoist has no path
 ANGLE = [n for n in names() if load(n)["mode"] == "angle"]
 
 
