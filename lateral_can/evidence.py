@@ -28,11 +28,10 @@ import numpy as np
 from hil.plant import Emulator
 
 from .can.signal_map import load_interface
-from .chain import ChainParams
 from .control.smc import FgSmcParams, FixedGainSMC, VariableGainSMC, VgSmcParams
 from .controller import Controller
 from .scenarios import Scenario, load, service_config
-from .sim import DEG, Recorder, SimConfig, SimResult, role_store, run
+from .sim import DEG, SimConfig, SimResult, role_store, run
 
 STEADY_WINDOW = 0.5      # s: the steady error of a step is taken over the last STEADY_WINDOW of its hold
 STEADY_BOUND_DEG = 0.2   # deg: the steady-error target, also the band of the settling time

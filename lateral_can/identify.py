@@ -44,7 +44,6 @@ import numpy as np
 
 from .can.codec import Codec
 from .can.logs import Log
-from .can.signal_map import SignalMap
 from .estimation.curvature_tf import CurvatureTfParams, CurvatureTransferEstimator
 from .estimation.eps_id import EpsIdentification, EpsIdParams, identify_eps
 from .models.vehicle import VehicleParams

@@ -252,7 +252,7 @@ class Replay:
         v = ekf.v
         curvature = ekf.yaw_rate / v if ekf.valid and v >= MIN_CURVATURE_SPEED else _NAN
         # the supervisor's own verdict of this tick (Supervisor.before stored it in its monitor)
-        verdict = self.controller.supervisor.plausibility._result
+        verdict = self.controller.supervisor.plausibility.verdict
         row = [self._n * self.params.dt, *roles,
                out.beta, out.bank_angle, ekf.yaw_rate, v, curvature, out.disturbance,
                float(r.inp.estimation_ready), float(ekf.valid), float(s.state), float(s.faults), float(s.limits),

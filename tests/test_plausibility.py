@@ -483,3 +483,11 @@ def test_ford_power_up_values_are_out_of_range(ford):
     assert all(not (r[1] >= 1.0) for r in rows)
     assert any(role_reason(r[3], "lat_accel") == Reason.RANGE for r in rows)
     assert np.mean([not r[3].yaw_rate for r in rows]) > 0.95
+
+
+def test_the_verdict_is_the_last_steps_result_and_a_bad_dt_does_not_replace_it():
+    mon = PlausibilityMonitor(vehicle=CAR)
+    first = mon.step(DT, 0.1, 2.0, 20.0, 0.5)
+    assert mon.verdict is first and first.valid
+    held = mon.step(math.nan, 0.1, 2.0, 20.0, 0.5)
+    assert not held.valid and mon.verdict is first

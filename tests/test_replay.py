@@ -98,7 +98,7 @@ from lateral_can.cli import main
 from lateral_can.config import default_config
 from lateral_can.controller import Controller
 from lateral_can.replay import TIME_RESOLUTION, Replay, ReplayParams, load
-from lateral_can.safety.plausibility import PlausibilityMonitor, PlausibilityParams
+from lateral_can.safety.plausibility import PlausibilityMonitor
 from lateral_can.service import DEFAULT_MAP
 
 DEMO_S = 3.0

@@ -198,6 +198,11 @@ class PlausibilityMonitor:
         self._result = self._verdict(False, 1, 1, 1, 1, 0, 0, 0)
         self._key: tuple[int, ...] | None = None     # the reasons and pairs _result was made of
 
+    @property
+    def verdict(self) -> Plausibility:
+        """The last tick's verdict (what step() returned for a valid dt)."""
+        return self._result
+
     def _signal(self, i: int, x: float, dt: float) -> int:
         """RANGE / RATE code of a finite value (0: fine); tracks the last value and the hold."""
         lo, hi, rate, jump = self._bounds[i]
