@@ -44,35 +44,58 @@ def _cycle(fn, items):
     return call
 
 
-@pytest.mark.parametrize("ttc, sac", [("abs", "vg_smc"), ("bs", "vg_smc"), ("abs", "abs"), ("lqr", "pid")])
-def test_chain_step(benchmark, ttc, sac):
-    chain = Chain(ChainParams(ttc=ttc, sac=sac))
-    benchmark(_cycle(lambda x: chain.step(DT, x), _inputs()))
+CHAINS = (("abs", "vg_smc"), ("bs", "vg_smc"), ("abs", "abs"), ("lqr", "pid"))
 
 
-def test_ekf_step(benchmark):
-    ekf = LateralEkf()
-    benchmark(_cycle(lambda x: ekf.step(DT, x.yaw_rate, x.lat_accel, x.speed, x.steer_angle / 15.0), _inputs()))
+def step_calls() -> dict[str, object]:
+    """Block name -> a call of no arguments stepping it once on the next of _inputs() (cycled):
+    `chain <ttc>+<sac>` for CHAINS, `ekf`, `smo`, `ttc <name>`, `sac <name>`."""
+    inputs = _inputs()
+    calls = {}
+    for ttc, sac in CHAINS:
+        chain = Chain(ChainParams(ttc=ttc, sac=sac))
+        calls[f"chain {ttc}+{sac}"] = _cycle(lambda x, c=chain: c.step(DT, x), inputs)
+    ekf, smo = LateralEkf(), SlidingModeObserver()
+    calls["ekf"] = _cycle(lambda x: ekf.step(DT, x.yaw_rate, x.lat_accel, x.speed, x.steer_angle / 15.0), inputs)
+    calls["smo"] = _cycle(lambda x: smo.step(DT, x.steer_angle, x.torque_applied), inputs)
+    ttc_items = [TTCInput(x.e_y, x.e_psi, x.kappa, x.kappa_rate, x.speed, x.yaw_rate, 0.001, x.steer_angle / 15.0)
+                 for x in inputs]
+    for name in sorted(TTCS):
+        cls, params = TTCS[name]
+        ttc = cls(params())
+        calls[f"ttc {name}"] = _cycle(lambda i, b=ttc: b.step(DT, i), ttc_items)
+    sac_items = [SACInput(x.steer_angle + 0.01, 0.01, 0.0, x.steer_angle,
+                          SteeringObservation(x.steer_angle, 0.1, 1.0, True)) for x in inputs]
+    for name in sorted(SACS):
+        cls, params = SACS[name]
+        sac = cls(params())
+        calls[f"sac {name}"] = _cycle(lambda i, b=sac: b.step(DT, i), sac_items)
+    return calls
 
 
-def test_smo_step(benchmark):
-    smo = SlidingModeObserver()
-    benchmark(_cycle(lambda x: smo.step(DT, x.steer_angle, x.torque_applied), _inputs()))
+@pytest.fixture(scope="module")
+def calls():
+    return step_calls()
+
+
+@pytest.mark.parametrize("ttc, sac", CHAINS)
+def test_chain_step(benchmark, calls, ttc, sac):
+    benchmark(calls[f"chain {ttc}+{sac}"])
+
+
+def test_ekf_step(benchmark, calls):
+    benchmark(calls["ekf"])
+
+
+def test_smo_step(benchmark, calls):
+    benchmark(calls["smo"])
 
 
 @pytest.mark.parametrize("name", sorted(TTCS))
-def test_ttc_step(benchmark, name):
-    cls, params = TTCS[name]
-    ttc = cls(params())
-    items = [TTCInput(x.e_y, x.e_psi, x.kappa, x.kappa_rate, x.speed, x.yaw_rate, 0.001, x.steer_angle / 15.0)
-             for x in _inputs()]
-    benchmark(_cycle(lambda i: ttc.step(DT, i), items))
+def test_ttc_step(benchmark, calls, name):
+    benchmark(calls[f"ttc {name}"])
 
 
 @pytest.mark.parametrize("name", sorted(SACS))
-def test_sac_step(benchmark, name):
-    cls, params = SACS[name]
-    sac = cls(params())
-    items = [SACInput(x.steer_angle + 0.01, 0.01, 0.0, x.steer_angle,
-                      SteeringObservation(x.steer_angle, 0.1, 1.0, True)) for x in _inputs()]
-    benchmark(_cycle(lambda i: sac.step(DT, i), items))
+def test_sac_step(benchmark, calls, name):
+    benchmark(calls[f"sac {name}"])

@@ -22,7 +22,8 @@ def _hog(stop_at: float) -> None:
         pass
 
 
-def main(seconds: float = 30.0, timer: str = "auto", hogs: int = 0) -> None:
+def measure(seconds: float = 30.0, timer: str = "auto", hogs: int = 0) -> dict[str, float]:
+    """The demo's metrics (tick lateness, missed ticks, tick work) over `seconds` of real time."""
     spec = {**load("ttc-sine-0.005"), "duration": seconds, "criteria": {}}
     config = load_config(overrides=[f"controller.timer={timer}"])
     procs = [multiprocessing.Process(target=_hog, args=(time.time() + seconds + 2.0,)) for _ in range(hogs)]
@@ -33,7 +34,11 @@ def main(seconds: float = 30.0, timer: str = "auto", hogs: int = 0) -> None:
     finally:
         for p in procs:
             p.terminate()
-    m = r.metrics
+    return r.metrics
+
+
+def main(seconds: float = 30.0, timer: str = "auto", hogs: int = 0) -> None:
+    m = measure(seconds, timer, hogs)
     print(f"{seconds:g} s, timer {timer}, {hogs} hogs: ticks {m['ticks']:.0f} missed {m['missed_ticks']:.0f} "
           f"late p50 {m['tick_late_p50_ms']:.2f} p99 {m['tick_late_p99_ms']:.2f} max {m['tick_late_max_ms']:.2f} ms, "
           f"work p50 {m['tick_work_p50_us']:.0f} p99 {m['tick_work_p99_us']:.0f} max {m['tick_work_max_us']:.0f} us")
