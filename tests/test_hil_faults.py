@@ -192,7 +192,7 @@ def test_format_faults_over_the_virtual_bus(kind, flag):
         codec = Codec(DB, SMAP)
         got = []
         for k in range(1, 401):
-            c._send(c.advance(k * 0.001))
+            c._send(c.advance(k * 0.001), k * 0.001)
             while (msg := rx.recv(timeout=0.0)) is not None:
                 if msg.arbitration_id == ID["EPS_STATUS"]:
                     got.append((k * 0.001, msg, codec.decode(msg, k * 0.001)))
