@@ -97,3 +97,15 @@ def test_a_nominal_scenario_fails_when_the_controller_stops_steering():
     assert config.safety.plausibility.bank_accel == 6.3
     assert track.metrics["disengaged_s"] == 0.0 and track.metrics["lat_err_max_m"] <= 0.2
     assert not failed_criteria(track)
+
+
+def test_bank_13_19_at_10_m_s_needs_its_test_track_allowance():
+    """At a constant 10 m/s (as lateral-can compare sweeps it) the 13 and 19 deg banks exceed the
+    public-road allowance (1.5 m/s^2): the vote flagged the accelerometer and the car ended 70 m off.
+    With the scenario's settings (g sin 20 deg = 3.4 m/s^2): measured 0.016 m, steering throughout."""
+    spec = {**load("bank-13-19"), "speed": 10.0}
+    road = run(spec, SimConfig())
+    assert road.metrics["disengaged_s"] > 5.0 and road.metrics["lat_err_max_m"] > 10.0
+    config = service_config(spec)
+    track = run(spec, SimConfig(chain=config.chain, safety=config.safety))
+    assert track.metrics["disengaged_s"] == 0.0 and track.metrics["lat_err_max_m"] <= 0.05
