@@ -2,8 +2,9 @@
 
 Each tick: one controller.Controller step (inputs, the safety supervisor's faults and
 engagement, the chain, the torque gate), encode the torque request with its counter
-and checksum, send; every `status_every` ticks the LATERAL_STATUS and LATERAL_SAFETY
-frames too.  Work time and lateness of every tick go into TickStats, the safety
+and checksum, send; every `status_every` ticks the LATERAL_STATUS frame too, and the
+LATERAL_SAFETY frame half a period after it (two frames and encodes in one tick made
+that tick's work the 99th percentile).  Work time and lateness of every tick go into TickStats, the safety
 layer's limits, faults and state changes into SafetyReport; both are summarised in
 the log every `summary_every` seconds and on exit.  Leaving the loop sends one
 inactive zero-torque request.
@@ -112,8 +113,11 @@ class Service:
         if encoded is not None:
             self.link.send(encoded.frame)
         self.report.record(t, r, tick.lateness > self._overrun)
-        if tick.index % self.status_every == 0:
+        phase = tick.index % self.status_every
+        if phase == 0:
             self._send_status(r, t)
+        if phase == self.status_every // 2:
+            self._send_safety(t)
         self.last = r
         return r
 
@@ -135,6 +139,9 @@ class Service:
                                          out.kappa_est if math.isfinite(out.kappa_est) else 0.0, t)
             if status is not None:
                 self.link.send(status.frame)
+
+    def _send_safety(self, t: float) -> None:
+        codec = self.codec
         if codec.has_safety_output:
             i = self.report.interval(codec.rejected_total())
             frame = codec.encode_safety(i.limits, i.override, i.rejected_frames, i.late_ticks, t)
