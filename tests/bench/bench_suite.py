@@ -19,9 +19,13 @@ Figures (medians; the scripts beside this one do the measuring):
 The JSON holds the machine (CPU model, cores, Python, platform, load average before and after)
 and per figure its value, unit, which way is better and whether the regression check applies.
 The check compares every checked figure with tests/bench/recorded.json and exits 1 when one is
-30 % worse (lower-is-better: > 1.3x the recorded; higher-is-better: < 0.7x).  Maximum lateness,
-missed ticks and the loaded run are recorded but not checked: they measure the machine's other
-load as much as this code.  `--record` writes the run as the new recorded.json.
+30 % worse (lower-is-better: > 1.3x the recorded; higher-is-better: < 0.7x).  The CPU-bound
+figures (step costs, sim and replay speed, tick work) are first scaled by the machine's speed
+at the time: a fixed pure-Python workload (a 100-iteration loop) timed before each part, its
+median against the recorded one, so a shared machine's load (which slowed everything 1.6x in
+one run, can.LogReader included) does not read as a regression; lateness is not scaled.
+Maximum lateness, missed ticks and the loaded run are recorded but not checked: they measure
+the machine's other load as much as this code.  `--record` writes the run as the new recorded.json.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import statistics
 import sys
 import tempfile
 import time
+import timeit
 from pathlib import Path
 
 import can
@@ -45,7 +50,7 @@ import bench_service
 from lateral_can.can.logs import Log
 from lateral_can.replay import Replay, ReplayParams
 from lateral_can.replay import load as load_map
-from lateral_can.scenarios import load
+from lateral_can.scenarios import load, service_config
 from lateral_can.sim import SimConfig, run
 
 RECORDED = Path(__file__).with_name("recorded.json")
@@ -68,8 +73,15 @@ def machine() -> dict[str, object]:
             "load_average_before": list(os.getloadavg())}
 
 
-def _figure(value: float, unit: str, better: str, checked: bool = True) -> dict[str, object]:
-    return {"value": value, "unit": unit, "better": better, "checked": checked}
+def _figure(value: float, unit: str, better: str, checked: bool = True, cpu: bool = True) -> dict[str, object]:
+    """`cpu`: the figure scales with the machine's speed (the check takes the reference loop's ratio out)."""
+    return {"value": value, "unit": unit, "better": better, "checked": checked, "cpu": cpu}
+
+
+def reference_loop_us(repeats: int = 15, number: int = 2000) -> float:
+    """The machine's speed now: a 100-iteration pure-Python loop, median of `repeats`, us."""
+    times = timeit.repeat("s = 0\nfor i in range(100): s += i", number=number, repeat=repeats)
+    return statistics.median(times) / number * 1e6
 
 
 def chain_figures(repeats: int = 7, calls: int = 2000) -> dict[str, dict]:
@@ -92,10 +104,10 @@ def service_figures(seconds: float) -> dict[str, dict]:
         idle = hogs == 0
         out[f"tick work p50, {label}"] = _figure(m["tick_work_p50_us"], "us", "lower", idle)
         out[f"tick work p99, {label}"] = _figure(m["tick_work_p99_us"], "us", "lower", idle)
-        out[f"lateness p50, {label}"] = _figure(m["tick_late_p50_ms"], "ms", "lower", idle)
-        out[f"lateness p99, {label}"] = _figure(m["tick_late_p99_ms"], "ms", "lower", idle)
-        out[f"lateness max, {label}"] = _figure(m["tick_late_max_ms"], "ms", "lower", False)
-        out[f"missed ticks, {label}"] = _figure(m["missed_ticks"], f"of {m['ticks']:.0f}", "lower", False)
+        out[f"lateness p50, {label}"] = _figure(m["tick_late_p50_ms"], "ms", "lower", idle, cpu=False)
+        out[f"lateness p99, {label}"] = _figure(m["tick_late_p99_ms"], "ms", "lower", idle, cpu=False)
+        out[f"lateness max, {label}"] = _figure(m["tick_late_max_ms"], "ms", "lower", False, cpu=False)
+        out[f"missed ticks, {label}"] = _figure(m["missed_ticks"], f"of {m['ticks']:.0f}", "lower", False, cpu=False)
     return out
 
 
@@ -103,10 +115,11 @@ def sim_figures(rounds: int = 3) -> dict[str, dict]:
     out = {}
     for name in SIM_SCENARIOS:
         spec = load(name)
+        config = service_config(spec)          # with the scenario's settings, as `lateral-can sim` runs it
         walls = []
         for _ in range(rounds):
             t0 = time.perf_counter()
-            run(spec, SimConfig())
+            run(spec, SimConfig(chain=config.chain, safety=config.safety))
             walls.append(time.perf_counter() - t0)
         out[f"sim {name}"] = _figure(spec["duration"] / statistics.median(walls), "x real time", "higher")
     return out
@@ -134,21 +147,26 @@ def replay_figures(rounds: int = 3, seconds: float = 60.0) -> dict[str, dict]:
             ours.append(bench_replay.timed(replay)[0])
     b, w = statistics.median(base), statistics.median(ours)
     return {"replay frames/s": _figure(frames / w, "frames/s", "higher"),
-            "replay vs can.LogReader": _figure(b / w, "x LogReader's speed", "higher"),
+            "replay vs can.LogReader": _figure(b / w, "x LogReader's speed", "higher", cpu=False),
             "can.LogReader frames/s": _figure(frames / b, "frames/s", "higher", False)}
 
 
-def regressions(figures: dict[str, dict], recorded: dict[str, dict], tolerance: float = REGRESSION) -> list[str]:
-    """The checked figures more than `tolerance` worse than their recorded value."""
+def regressions(figures: dict[str, dict], recorded: dict[str, dict], tolerance: float = REGRESSION,
+                speed: float = 1.0) -> list[str]:
+    """The checked figures more than `tolerance` worse than their recorded value; `speed`: the
+    reference loop's time now over its recorded time (> 1: the machine is slower), by which the
+    CPU-bound figures are scaled back first."""
     out = []
     for name, rec in recorded.items():
         new = figures.get(name)
         if new is None or not rec.get("checked", True):
             continue
         old, value = rec["value"], new["value"]
+        if new.get("cpu", False):
+            value = value / speed if rec["better"] == "lower" else value * speed
         worse = value > old * (1.0 + tolerance) if rec["better"] == "lower" else value < old * (1.0 - tolerance)
         if worse:
-            out.append(f"{name}: {value:.4g} {new['unit']} against {old:.4g} recorded")
+            out.append(f"{name}: {value:.4g} {new['unit']} (at the recorded machine speed) against {old:.4g} recorded")
     return out
 
 
@@ -160,10 +178,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-check", action="store_true", help="do not compare with the recorded figures")
     args = ap.parse_args(argv)
     result = {"machine": machine(), "figures": {}}
+    loops = []
     for part, fn in (("chain", chain_figures), ("sim", sim_figures), ("replay", replay_figures),
                      ("service", lambda: service_figures(args.seconds))):
         print(f"{part} ...", file=sys.stderr, flush=True)
+        loops.append(reference_loop_us())
         result["figures"].update(fn())
+    result["figures"]["reference loop"] = _figure(statistics.median(loops), "us", "lower", False, cpu=False)
     result["machine"]["load_average_after"] = list(os.getloadavg())
     for name, f in result["figures"].items():
         print(f"{name:36s} {f['value']:12.4g} {f['unit']}{'' if f['checked'] else '  (not checked)'}")
@@ -174,7 +195,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_check or not RECORDED.exists():
         return 0
     recorded = json.loads(RECORDED.read_text())
-    bad = regressions(result["figures"], recorded["figures"])
+    reference = recorded["figures"].get("reference loop")
+    speed = result["figures"]["reference loop"]["value"] / reference["value"] if reference else 1.0
+    print(f"machine speed: the reference loop takes {speed:.2f}x its recorded time")
+    bad = regressions(result["figures"], recorded["figures"], speed=speed)
     print(f"against {RECORDED.name} ({recorded['machine']['cpu']}, {recorded['machine']['date']}): "
           + ("no regression" if not bad else f"{len(bad)} figure(s) {REGRESSION:.0%} worse"))
     for line in bad:
