@@ -31,7 +31,8 @@ CANTOOLS = Path(sys.executable).with_name("cantools")
 # `python -m lateral_can.cli` has no __main__ guard; call the entry point as the script does.
 CLI = "from lateral_can.cli import main; main(prog_name='lateral-can')"
 SCENARIO = "ttc-ramp-0.003"
-REQUEST, COMMAND = 0x2E0, 0x200
+REQUEST, COMMAND, EPS_STATUS = 0x2E0, 0x200, 0x090
+EPS_AWAY = (0, 4)                # EPS_STATE off / temporarily unavailable: it takes no request
 RATE_HZ = 100.0
 COMMAND_PERIOD = 0.050           # LATERAL_COMMAND at 20 Hz
 # The outside-client test's map gives LATERAL_COMMAND this timeout (the reference map's is five
@@ -225,7 +226,7 @@ def test_outside_client_engages_cansend_disengages_and_sigterm_ends_with_zero_to
     disengage frame stops the torque within a few ticks, and after re-engaging, SIGTERM ends the
     service with an inactive zero-torque request and exit status 0."""
     codec = new_codec()
-    with candump(f"{REQUEST:03X}:7FF", f"{COMMAND:03X}:7FF") as dump:
+    with candump(f"{REQUEST:03X}:7FF", f"{COMMAND:03X}:7FF", f"{EPS_STATUS:03X}:7FF") as dump:
         # a straight road (sac-sine-9's): between the engagements nobody steers, and on the curved
         # SCENARIO the car could leave the camera's range, so that a re-engage was refused (stale path)
         car = start_car(spawn_python, vcan, "--no-commands", "--duration", "60", "-s", "sac-sine-9")
@@ -274,7 +275,18 @@ def test_outside_client_engages_cansend_disengages_and_sigterm_ends_with_zero_to
     to_active = next(i for i, f in enumerate(engaged) if is_active(f))
     engage_rate = (n_on - 1) / (t_last - commands[0].timestamp)
     print(f"\nengage frames: {n_on} at {engage_rate:.1f} Hz; {to_active} inactive request(s) after the first")
-    assert to_active <= FEW_TICKS and all(map(is_active, engaged[to_active:])), (
+    # Engaged up to the disengage frame: every request active, except while the EPS said it takes none
+    # (a guest short of CPU can send a request late enough for the EPS to time it out: then it is
+    # unavailable for its recovery time, and the service, still engaged, sends inactive zero torque).
+    eps = [(f.timestamp, f.data[4] & 7) for f in dumped if f.arbitration_id == EPS_STATUS]
+    assert len(eps) >= 100, "candump saw the car's EPS_STATUS"
+
+    def eps_away(t: float) -> bool:
+        return any(t - 0.1 <= ts <= t and state in EPS_AWAY for ts, state in eps)
+
+    inactive = [f for f in engaged[to_active:] if not is_active(f)]
+    print(f"{len(inactive)} of {len(engaged) - to_active} requests inactive while engaged, the EPS away")
+    assert to_active <= FEW_TICKS and all(eps_away(f.timestamp) for f in inactive), (
         f"engaged up to the disengage frame ({t_off - t_last:.3f} s after the last engage frame): {service.stderr()}")
 
     # disengage: the frame, not the command timeout, ends it (the last engage frame is still fresh)
