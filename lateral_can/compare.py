@@ -32,7 +32,6 @@ from hil.plant import EmulatorParams
 
 from . import perturb, scenarios
 from .chain import SACS, TTCS, ChainParams
-from .config import load_config
 from .models.vehicle import G
 from .safety.supervisor import SafetyParams
 from .scenarios import Scenario
@@ -144,8 +143,7 @@ def build_cases(scenario_names: Iterable[str] = ("all",), ttcs: Iterable[str] = 
         configs = {}
         for ttc, sac in pairs:
             sets = [*([f"controller.ttc={ttc}"] if ttc else []), f"controller.sac={sac}", *overrides]
-            sc = load_config(config_path, sets, environ={}, check=False, settings=spec.get("settings"),
-                             settings_origin=f"scenario {scenario} settings")
+            sc = scenarios.service_config(spec, config_path, sets, environ={}, check=False)
             configs[ttc, sac] = SimConfig(chain=sc.chain, safety=sc.safety, dt=sc.controller.period)
         for speed in speed_list:
             base = with_speed(spec, speed, duration)

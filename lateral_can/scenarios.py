@@ -27,10 +27,11 @@ def load(name_or_path: str | Path) -> dict:
 
 
 def service_config(spec: Mapping, path: str | Path | None = None, overrides: Iterable[str] = (),
-                   environ: Mapping[str, str] | None = None) -> ServiceConfig:
+                   environ: Mapping[str, str] | None = None, check: bool = True) -> ServiceConfig:
     """The configuration to run `spec` with: its settings, then the user's file, environment and
-    ``--set`` over them (config.load_config; ValueError naming the key)."""
-    return load_config(path, overrides, environ, settings=spec.get("settings"),
+    ``--set`` over them (config.load_config, whose `check` builds the chain once; ValueError naming
+    the key)."""
+    return load_config(path, overrides, environ, check, settings=spec.get("settings"),
                        settings_origin=f"scenario {spec.get('name', 'unnamed')} settings")
 
 
