@@ -3,7 +3,6 @@ and backlash, the EPS unit's torque path and state machine, request timing, step
 
 import math
 import sys
-import timeit
 
 import pytest
 from hypothesis import given, settings
@@ -16,6 +15,7 @@ from hil.vehicle import Body, CarParams
 from lateral_can.models import tire as tire_model
 from lateral_can.models.eps import EpsParams
 from lateral_can.models.vehicle import VehicleParams, steady_state
+from timing import cost_in_loops
 
 H = 0.001
 DEG = math.pi / 180.0
@@ -365,9 +365,5 @@ def test_plant_step_cost():
         clock[0] += 0.01
         emu.step(clock[0], 1.5, True, clock[0] - 0.01)
 
-    steps, loops = [], []
-    for _ in range(9):
-        steps.append(timeit.timeit(ten_steps, number=50) / 500)
-        loops.append(timeit.timeit("s = 0\nfor i in range(100): s += i", number=500) / 500)
-    ratio = min(steps) / min(loops)
+    ratio = cost_in_loops(ten_steps, number=50, rounds=9, per_call=10, loop_number=500)
     assert ratio <= 3.5, f"{ratio:.2f} loops a step"

@@ -6,7 +6,6 @@ from __future__ import annotations
 import glob
 import math
 import sys
-import timeit
 from pathlib import Path
 
 import can
@@ -24,6 +23,7 @@ from lateral_can.safety.plausibility import (PAIR_LAT_STEER, PAIR_YAW_LAT, PAIR_
                                              Plausibility, PlausibilityMonitor, PlausibilityParams, Reason,
                                              role_reason)
 from lateral_can.sim import role_store
+from timing import cost_in_loops
 
 DT = 0.01
 CAR = EmulatorParams().car.vehicle
@@ -386,14 +386,8 @@ def test_step_cost():
     args = [tuple(map(float, r[1:])) for r in rows]
     it = iter(args * 400)
     step = mon.step
-    # The machine is shared: compare with a plain 100-iteration loop timed in alternation
-    # (the step costs 2.5-5 such loops; both grow alike under load).
-    pers, loops = [], []
-    for _ in range(15):
-        pers.append(timeit.timeit(lambda: step(DT, *next(it)), number=1000) / 1000)
-        loops.append(timeit.timeit("s = 0\nfor i in range(100): s += i", number=1000) / 1000)
-    per, loop = min(pers), min(loops)
-    assert per < 8.0 * loop
+    # The step costs 2.5-5 plain 100-iteration loops.
+    assert cost_in_loops(lambda: step(DT, *next(it)), number=1000, rounds=15) < 8.0
 
 
 # ---- the real Ford Fusion logs (candump -L), decoded with dbc/ford_fusion.map.toml
