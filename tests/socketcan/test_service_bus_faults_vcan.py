@@ -389,6 +389,16 @@ def not_steering(service: Proc, since: float) -> str:
                       if s.t > since and "lateral_can.safety" in s.text and "limit" not in s.text)
 
 
+def engage_steer_and_stop(obs: Observer, switch: Switch, service: Proc, car: Proc, log: list[str]) -> Engaged:
+    """The driver's new engage edge, steering seen for STEER_REQUESTS + 10 requests, then SIGTERM (exit 0)."""
+    again = engage(obs, switch, service, car, log)
+    while len(obs.of(REQUEST, after=again.t_active)) < STEER_REQUESTS + 10:
+        time.sleep(0.05)
+    assert service.alive() and car.alive()
+    assert service.stop() == 0, service.log[-3000:]
+    return again
+
+
 def start(procs, name: str, scenario: Path) -> tuple[Proc, Proc]:
     car = procs(CAR, str(scenario), name, str(CAR_STEP), str(EPS_TIMEOUT_PERIODS))
     service = procs(CLI, "run", "--interface", "socketcan", "--channel", name)
@@ -437,12 +447,7 @@ def test_interface_down_and_up_while_steering(iface, procs, scenario):
                                   "a request after up", service, car)
         time.sleep(1.0)                        # MODE 2 frames keep coming: no engage without a new edge
         t_hold = time.time()
-        again = engage(obs, switch, service, car, notes)
-        torques_again = again.torques
-        while len([s for s in obs.of(REQUEST, after=again.t_active)]) < STEER_REQUESTS + 10:
-            time.sleep(0.05)
-        assert service.alive() and car.alive()
-        assert service.stop() == 0, service.log[-3000:]
+        again = engage_steer_and_stop(obs, switch, service, car, notes)
     finally:
         switch.close()
         obs.close()
@@ -487,7 +492,7 @@ def test_interface_down_and_up_while_steering(iface, procs, scenario):
     assert len(mode2_after_up) >= 5, "MODE 2 frames kept coming after up, and did not engage"
 
     # (d) a new edge: ACTIVE (cascade) with non-zero torque
-    assert again.t_status > again.t_edge and max(map(abs, torques_again)) > 0.0, torques_again
+    assert again.t_status > again.t_edge and max(map(abs, again.torques)) > 0.0, again.torques
     reengage = again.t_active - again.t_edge
     fault_bits = {faults for _, faults in after_up}
     print(f"\n"
@@ -498,7 +503,7 @@ def test_interface_down_and_up_while_steering(iface, procs, scenario):
           f"{', '.join(sorted(fault_names(b) for b in fault_bits))}; {len(requests_after_up)} inactive zero requests, "
           f"{len(mode2_after_up)} MODE 2 frames without engaging; {len(after_up)} status frames after up\n"
           f"re-engage: first active request {1e3 * reengage:.0f} ms after the edge frame (try {again.tries}), "
-          f"max |T| {max(map(abs, torques_again)):.2f} N m; switch sends refused while down: {switch.failed}")
+          f"max |T| {max(map(abs, again.torques)):.2f} N m; switch sends refused while down: {switch.failed}")
     assert reengage < 1.0 + SLACK
 
 
@@ -533,11 +538,7 @@ def test_bus_off_error_frame_faults_and_restart_recovers_after_a_new_engage(ifac
             raise AssertionError("\n".join(notes))
         time.sleep(1.0)                        # MODE 2 still on: the FAULT stays latched
         t_hold = time.time()
-        again = engage(obs, switch, service, car, notes)
-        while len(obs.of(REQUEST, after=again.t_active)) < STEER_REQUESTS + 10:
-            time.sleep(0.05)
-        assert service.alive() and car.alive()
-        assert service.stop() == 0, service.log[-3000:]
+        again = engage_steer_and_stop(obs, switch, service, car, notes)
     finally:
         switch.close()
         obs.close()
