@@ -5,7 +5,8 @@
            --> path predictor (camera frames -> 100 Hz)  [cascade]
            --> TTC (path errors -> road-wheel angle)  [cascade]  5
            --> reference shaping (theta_r, theta_r', theta_r''; angle mode: its own bandwidth)
-           --> lateral limits (ISO 11270 on the commanded path [cascade]; angle and rate [both])
+           --> lateral limits (ISO 11270 on the commanded path, anchored to the accelerometer
+               [cascade]; angle and rate [both])
            --> SAC (pinion angle -> pinion torque)    [angle, cascade]  4
            --> torque clamp to the EPS limit (the safety supervisor's gate follows)
 
@@ -159,6 +160,7 @@ class Chain:
         for block in (self.ekf, self.smo, self.ttc, self.sac, self.reference, self.angle_reference, self.path,
                       self.limiter, self.angle_limiter, self.merge):
             block.reset()
+        self.limiter.forget()
         self._mode = Mode.OFF
 
     def step(self, dt: float, inp: ChainInput, adapt: bool = True) -> ChainOutput:
@@ -168,6 +170,8 @@ class Chain:
         delta = steer_angle / ratio
         ekf = self.ekf.step(dt, yaw_rate, lat_accel, speed, delta)
         obs = self.smo.step(dt, steer_angle, torque_applied)
+        bank_angle = ekf[4] if ekf[5] else 0.0
+        self.limiter.observe(dt, steer_angle, lat_accel, speed, bank_angle)
         entered = mode != self._mode
         if entered:
             start = obs[0] if obs[3] else steer_angle
@@ -198,7 +202,7 @@ class Chain:
         limiter = self.limiter if mode == _CASCADE else self.angle_limiter
         previous = limiter.theta
         theta_ref = ref[0]
-        lim = limiter.step(dt, theta_ref, speed, ekf[4] if ekf[5] else 0.0)
+        lim = limiter.step(dt, theta_ref, speed, bank_angle)
         limits = lim[1]
         self._cut = limits != 0
         if limits:

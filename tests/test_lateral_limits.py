@@ -223,6 +223,76 @@ def test_reset_starts_the_rate_limits_without_a_jump():
     assert lim.step(DT, 0.0, 0.5, 0.0).theta == 0.0
 
 
+# ---- the window anchored to the accelerometer -----------------------------------------------------------
+
+LIGHT = replace(CAR, mass=0.7 * CAR.mass)       # the controller's model 30 % light: it understeers less
+
+
+def true_accel(theta, v):
+    """The felt acceleration the real car (CAR) has in steady state at steering-wheel angle theta, flat road."""
+    return v * v * theta / RATIO / (SS.d0 + SS.d1 * v * v)
+
+
+def test_model_error_moves_the_model_only_window_the_anchored_one_keeps_3_m_s2():
+    """At 30 m/s the light model says 3.44 m/s^2 of the angle at which the car has 2.9: the model-only
+    window stops the car at 2.53 m/s^2 (a 2.7 m/s^2 curve is cut, the car runs wide); observing the car
+    at 2.9 m/s^2 for 10 s puts the window's edge at 3.00 of the car's own acceleration."""
+    v = 30.0
+    model_only = LateralLimiter(replace(L_MAX, anchor_time=math.inf), LIGHT)
+    edge = settle(model_only, 90.0 * DEG, v).theta
+    assert true_accel(edge, v) == pytest.approx(2.528, abs=0.001)
+
+    lim = LateralLimiter(L_MAX, LIGHT)
+    theta_car = 2.9 / true_accel(1.0, v)            # the car holds 2.9 m/s^2 on a curve
+    for _ in range(1000):
+        lim.observe(DT, theta_car, 2.9, v, 0.0)
+    light = SteadyStateGains(LIGHT)
+    model_a = v * v * theta_car / RATIO / (light.d0 + light.d1 * v * v)
+    assert lim.correction == pytest.approx(2.9 - model_a, rel=1e-4)    # -0.54 m/s^2
+    lim.reset(theta_car)
+    out = settle(lim, 90.0 * DEG, v)
+    assert out.limits == Limit.LAT_ACCEL and out.lat_accel == pytest.approx(3.0, abs=1e-12)
+    assert true_accel(out.theta, v) == pytest.approx(3.0, abs=0.03)
+
+
+def test_correction_time_constant_bound_and_bad_input():
+    v, theta = 20.0, 10.0 * DEG
+    lim = LateralLimiter()
+    lim.reset(theta)
+    a_model = lim.step(DT, theta, v, 0.0).lat_accel        # the model's own acceleration of the angle, 1.116
+    for _ in range(100):                                    # 1 s = anchor_time: 1 - (1 - dt/T)^100
+        lim.observe(DT, theta, a_model + 0.5, v, 0.0)
+    assert lim.correction == pytest.approx(0.5 * (1.0 - 0.99 ** 100), rel=1e-9)   # 0.317 m/s^2
+    e = lim.correction
+    for bad in ((math.nan, 1.0, v), (theta, math.inf, v), (theta, 1.0, 0.5), (theta, 1.0, math.nan)):
+        lim.observe(DT, bad[0], bad[1], bad[2], 0.0)        # non-finite, or below min_speed: unchanged
+        assert lim.correction == e
+    lim.observe(0.0, theta, 50.0, v, 0.0)
+    assert lim.correction == e
+    for _ in range(2000):                                   # an accelerometer 10 m/s^2 off moves it by 1 at most
+        lim.observe(DT, theta, a_model + 10.0, v, 0.0)
+    assert lim.correction == L_MAX.max_correction
+    lim.reset(theta)                                        # an engagement keeps it, forget() clears it
+    assert lim.correction == L_MAX.max_correction
+    assert lim.step(DT, theta, v, 0.0).lat_accel == pytest.approx(a_model + 1.0, abs=1e-12)
+    lim.forget()
+    assert lim.correction == 0.0
+
+
+def test_infinite_anchor_time_is_the_model_alone():
+    lim = LateralLimiter(replace(L_MAX, anchor_time=math.inf))
+    for _ in range(100):
+        lim.observe(DT, 10.0 * DEG, 2.0, 20.0, 0.0)
+    assert lim.correction == 0.0
+
+
+@pytest.mark.parametrize("field, value", [("anchor_time", 0.0), ("anchor_time", math.nan),
+                                          ("max_correction", -0.1), ("max_correction", math.inf)])
+def test_anchor_params_reject_bad_values(field, value):
+    with pytest.raises(ValueError, match=f"lateral_limits.{field}"):
+        LateralLimits(**{field: value})
+
+
 # ---- properties -----------------------------------------------------------------------------------------
 
 finite_angle = st.floats(-20.0, 20.0)
@@ -231,6 +301,7 @@ sample = st.tuples(
     st.one_of(finite_angle, st.sampled_from([math.nan, math.inf, 1e300])),
     st.one_of(st.floats(-5.0, 60.0), st.sampled_from([0.0, 0.999, 1.0, math.nan, 1e200])),
     st.one_of(st.floats(-0.8, 0.8), st.sampled_from([math.nan, 38.0 * DEG])),
+    st.one_of(st.none(), st.tuples(finite_angle, st.one_of(st.floats(-30.0, 30.0), st.just(math.nan)))),
 )
 
 
@@ -243,7 +314,11 @@ def check_bounds(theta0, seq):
     lim.reset(theta0)
     m, rate, eps = L_MAX.max_angle, L_MAX.max_angle_rate, 1e-9
     prev = max(-m, min(m, theta0))
-    for dt, theta_des, v, bank in seq:
+    for dt, theta_des, v, bank, measured in seq:
+        if measured is not None:                        # the car's angle and accelerometer, observed
+            lim.observe(dt, *measured, v, bank)
+        e = lim.correction
+        assert abs(e) <= L_MAX.max_correction
         out = lim.step(dt, theta_des, v, bank)
         assert math.isfinite(out.theta) and abs(out.theta) <= m
         if not out.valid:
@@ -256,7 +331,7 @@ def check_bounds(theta0, seq):
         if v >= L_MAX.min_speed:
             f = G * math.sin(bank)
             gain = RATIO * (SS.d0 + SS.d1 * v * v) / (v * v)       # d(theta)/d(v^2 kappa)
-            base = RATIO * SS.df * f + gain * f
+            base = RATIO * SS.df * f + gain * (f - e)
             jerk = gain * L_MAX.max_lat_jerk * dt
             assert abs(out.theta - prev) <= jerk * (1 + eps) + 1e-15
             lo = max(base - gain * L_MAX.max_lat_accel, prev - jerk, prev - rate * dt, -m)
