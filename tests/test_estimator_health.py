@@ -55,8 +55,8 @@ def test_default_bounds_are_above_the_ekf_start_and_the_chi_square_tail():
     p0 = EkfParams().p0
     assert P.max_beta_std / math.sqrt(p0[0]) == pytest.approx(3.16, abs=0.01)      # P0 passes
     assert P.max_bank_force_std / math.sqrt(p0[3]) == pytest.approx(2.5)
-    # P(chi2_1 > 10.83) = 0.001: erfc(sqrt(10.83/2))
-    assert math.erfc(math.sqrt(P.nis_threshold / 2.0)) == pytest.approx(1.0e-3, rel=0.01)
+    # P(chi2_1 > 25) = 5.7e-7: erfc(sqrt(25/2)), a 5-sigma innovation
+    assert math.erfc(math.sqrt(P.nis_threshold / 2.0)) == pytest.approx(5.73e-7, rel=0.01)
     assert EstimatorHealth().step(ekf_out(bank_var=p0[3], beta_var=p0[0], valid=False), GOOD_SMO).ok
 
 
@@ -101,16 +101,16 @@ def test_injected_covariance_blow_up_detected_when_the_bank_std_passes_5000_n():
     assert math.ceil(math.log((30000.0 / 300.0) ** 2, 1.5)) - ticks == 9
 
 
-def test_nis_needs_5_of_the_last_10_above_10_83():
+def test_nis_needs_5_of_the_last_10_above_25():
     mon = EstimatorHealth()
-    seq = [0.1, 1e6, 0.1, 11.0, 0.1, 20.0, 0.1, math.inf, 0.1, 0.1]   # 4 of 10: a single outlier is no fault
+    seq = [0.1, 1e6, 0.1, 26.0, 0.1, 40.0, 0.1, math.inf, 0.1, 0.1]   # 4 of 10: a single outlier is no fault
     for x in seq:
         h = mon.step(ekf_out(nis_yaw=x), GOOD_SMO)
         assert h.ok
     assert h.nis_yaw_count == 4
     h = mon.step(ekf_out(nis_yaw=math.nan), GOOD_SMO)       # non-finite counts: the 5th
     assert not h.ok and h.reason == eh.NIS_YAW and h.nis_yaw_count == 5 and h.value == 5.0
-    h = mon.step(ekf_out(nis_yaw=10.83), GOOD_SMO)          # at the threshold is not above; 1e6 leaves
+    h = mon.step(ekf_out(nis_yaw=25.0), GOOD_SMO)           # at the threshold is not above; 1e6 leaves
     assert h.ok and h.nis_yaw_count == 4
     for _ in range(10):
         h = mon.step(ekf_out(), GOOD_SMO)
@@ -233,7 +233,7 @@ def test_no_false_alarm_over_whole_nominal_scenarios(nominal_runs, name):
     mon = EstimatorHealth()
     hs = [mon.step(e, s) for e, s in rows]
     assert all(h.ok for h in hs)
-    # margins: not one NIS sample above 10.83 (measured max 1.7), |disturbance| <= 12 N m (bound 100),
+    # margins: not one NIS sample above 25 (measured max 1.7), |disturbance| <= 12 N m (bound 100),
     # bank std <= 2001 N (the EKF's start; 5000 bound), beta std <= 0.032 rad (0.1 bound)
     assert max(h.nis_yaw_count + h.nis_lat_count for h in hs) == 0
     valid = [e for e, _ in rows if e.valid]
@@ -266,7 +266,7 @@ FAULTS = {
 @pytest.mark.parametrize("fault", list(FAULTS))
 def test_closed_loop_sensor_faults_detected_within_6_ticks(scenario, fault):
     """Faults from t = 10 s (ttc-sine-0.01 at 15 m/s in the curve; bank-13-19 on the 13 deg bank): the
-    innovations after the fault are above 10.83 (yaw NIS about 150 on average, 0.1 before), so the 5th faulty
+    innovations after the fault are above 25 (yaw NIS about 150 on average, 0.1 before), so the 5th faulty
     tick trips; 6th for the random garbage when one draw lands near the true value (2 of 3 seeds on bank-13-19)."""
     fn, reason = FAULTS[fault]
     rows = closed_loop(scenario, fn, 10.0, 11.0)

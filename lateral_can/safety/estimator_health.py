@@ -7,9 +7,12 @@ Checked at every tick, first hit reported:
    (defaults 0.1 rad and 5000 N standard deviation: 3.2x and 2.5x the EKF's initial ones,
    160x and 16-30x what it converges to in the shipped scenarios);
 3. innovation far outside its bound: the normalised innovation squared of a scalar update
-   is chi-square with 1 dof when the filter is consistent, so one sample above 10.83
-   (p = 0.001) is no fault, but ``nis_count`` of the last ``nis_window`` are (5 of 10: a
-   consistent filter does that with p ~ 2.5e-13 per tick).  A non-finite NIS counts as above.
+   is chi-square with 1 dof when the filter is consistent, so one sample above 25 (a 5-sigma
+   innovation, p = 5.7e-7) is no fault, but ``nis_count`` of the last ``nis_window`` are (5 of
+   10).  A non-finite NIS counts as above.  25, not the 0.001 quantile 10.83: a vehicle
+   model 30 % off (mass and yaw inertia -30 %, cornering stiffness +30 %) at 30 m/s on a
+   2.7 m/s^2 curve biases the yaw-rate innovation to NIS 5.6 on average, 12.8 at its peak,
+   and 10.83 disengaged the car there; the faults to catch give 150 to 1e7.
    The windows only move on ticks where the EKF ran its update (valid);
 4. the SMO's lumped load torque non-finite or beyond ``max_disturbance`` for
    ``disturbance_ticks`` ticks in a row (100 N m: 2.4x the EPS's 42 N m, more than any
@@ -43,7 +46,7 @@ DISTURBANCE = "smo disturbance out of bounds"
 
 @dataclass(frozen=True)
 class EstimatorHealthParams:
-    nis_threshold: float = 10.83           # chi-square 1 dof, p = 0.001
+    nis_threshold: float = 25.0            # chi-square 1 dof, p = 5.7e-7 (5 sigma)
     nis_window: int = 10                   # ticks (M)
     nis_count: int = 5                     # exceedances in the window that make a fault (N)
     max_beta_std: float = 0.1              # rad
