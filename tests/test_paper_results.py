@@ -143,14 +143,15 @@ def test_abs_curvature_estimate_within_5_percent_in_4_s():
 def test_abs_curvature_estimate_on_average_and_where_it_fails():
     """What the estimate does meet, and the 9 m/s lane of bank-lanes: from 4 s into the seed's
     ramp the mean error is 2.8 % (last second 1.8 %); in the 40 and 35.8 m/s lanes 4.3 and 4.1 %;
-    at 8.9 m/s the cascade hunts at about 0.8 Hz (steering +-6-12 deg) and the estimate swings
-    with it (mean error 97 %, investigation in docs/paper_results.md)."""
+    at 8.9 m/s the cascade no longer hunts (the scheduled heading reference, ttc.md section 11)
+    but the estimate is biased by the EKF's side-slip error (mean error 46 %, was 97 % swinging;
+    investigation in docs/paper_results.md)."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
     assert seg["err_after_4s_mean_pct"] <= 5.0 and seg["err_last_s_mean_pct"] <= 5.0
     lanes = ev.curvature_segments("bank-lanes")
     assert [round(s["speed"], 1) for s in lanes][:2] == [40.0, 35.8]
     assert all(s["err_after_4s_mean_pct"] <= 5.0 for s in lanes[:2])
-    assert lanes[-1]["speed"] == pytest.approx(8.9) and lanes[-1]["err_after_4s_mean_pct"] >= 50.0
+    assert lanes[-1]["speed"] == pytest.approx(8.9) and 30.0 <= lanes[-1]["err_after_4s_mean_pct"] <= 60.0
 
 
 def test_curvature_tracking_converges_and_the_yaw_rate_jitters_above_v_kappa():

@@ -10,6 +10,7 @@ import timeit
 import pytest
 from test_ttc_bs import CO, VP, inside, lateral_errors, never_increases, ramp, rk4, simulate_full, sine
 
+from lateral_can.control.feedforward import SteadyStateGains
 from lateral_can.control.interfaces import TTCInput
 from lateral_can.control.ttc_abs import SEED_PARAMS, ABSParams, ABSTracker
 
@@ -222,6 +223,30 @@ def test_bad_input_holds_output_and_state(dt, inp):
     twin = ABSTracker(ABSParams(), VP)
     twin.step(0.01, good_inp)
     assert ctrl.step(0.01, good_inp) == twin.step(0.01, good_inp)
+
+
+def test_scheduled_slip_reference_blends_measured_below_10_m_s():
+    """x = (c1 + c2)*B(v)/v: 0.5 at 12.92 m/s, 1.0 at 10.13 m/s for the nominal car (B = 1.6 m - 0.0057 s^2/m*v^2).
+    Above the blend the output is steady_state's bit for bit, below it measured's."""
+    ctrl = ABSTracker(ABSParams(), VP)
+    b = SteadyStateGains(VP)
+    assert (b.b0, b.b1) == pytest.approx((1.6, -0.005714), abs=1e-6)
+    assert ctrl.slip_weight(12.93) == 1.0 and ctrl.slip_weight(12.91) < 1.0
+    assert ctrl.slip_weight(10.14) > 0.0 and ctrl.slip_weight(10.12) == 0.0
+    weights = [ctrl.slip_weight(v / 100) for v in range(900, 1400)]
+    assert all(a <= b for a, b in zip(weights, weights[1:])) and ctrl.slip_weight(11.6) == pytest.approx(0.567, abs=0.001)
+    inp = lambda v: TTCInput(0.05, 0.01, 0.003, 0.0, v, 0.003 * v, 0.004, 0.0, 0.01)    # beta = 0.004 rad
+    for v, same_as in ((20.0, "steady_state"), (30.0, "steady_state"), (8.0, "measured"), (5.0, "measured")):
+        out = ABSTracker(ABSParams(), VP).step(0.01, inp(v))
+        assert out == ABSTracker(ABSParams(slip_reference=same_as), VP).step(0.01, inp(v)), v
+    between = ABSTracker(ABSParams(), VP).step(0.01, inp(11.6)).delta_des
+    ends = sorted(ABSTracker(ABSParams(slip_reference=r), VP).step(0.01, inp(11.6)).delta_des
+                  for r in ("steady_state", "measured"))
+    assert ends[0] < between < ends[1]
+    with pytest.raises(ValueError, match="abs.schedule_from"):
+        ABSParams(schedule_from=1.0, schedule_to=0.5)
+    with pytest.raises(ValueError, match="abs.slip_reference"):
+        ABSParams(slip_reference="sometimes")
 
 
 def test_params_validated():

@@ -40,6 +40,7 @@ from .interfaces import TTCInput, TTCOutput
 from .ttc_bs import SLIP_REFERENCES, check_common
 
 _isfinite = math.isfinite
+ABS_SLIP_REFERENCES = (*SLIP_REFERENCES, "scheduled")
 
 
 @dataclass(frozen=True)
@@ -63,11 +64,16 @@ class ABSParams:
     dead_zone: float = 1e-3     # no adaptation while sqrt(z1^2 + z2^2 + z3^2) <= dead_zone
     feedforward: str = "steady_state"
     ff_curvature: str = "estimate"       # curvature for feedforward and beta_ss: "estimate" or "measured"
-    slip_reference: str = "steady_state"  # as in BSParams
+    slip_reference: str = "scheduled"   # "none", "steady_state", "measured" (as in BSParams), "scheduled"
+    schedule_from: float = 0.5  # "scheduled": steady_state while x = (c1 + c2)*B(v)/v <= schedule_from,
+    schedule_to: float = 1.0    #   measured from x >= schedule_to, linear between (B = dbeta_ss/dkappa)
     min_speed: float = 1.0      # m/s
 
     def __post_init__(self) -> None:
-        check_common("abs", self.c1, self.c2, self.c3, self.feedforward, self.slip_reference, self.min_speed)
+        check_common("abs", self.c1, self.c2, self.c3, self.feedforward, self.slip_reference, self.min_speed,
+                     ABS_SLIP_REFERENCES)
+        if not (_isfinite(self.schedule_from + self.schedule_to) and 0.0 <= self.schedule_from < self.schedule_to):
+            raise ValueError("abs.schedule_from and abs.schedule_to must be finite with 0 <= schedule_from < schedule_to")
         for name in ("l1", "l2", "l3", "l1_speed", "kappa_max", "factor_min"):
             value = getattr(self, name)
             if not (_isfinite(value) and value > 0.0):
@@ -112,7 +118,8 @@ class ABSTracker:
         self._design_gain = -c.a22 / c.b2
         self._ff = Feedforward(params.feedforward, vehicle, self._design_gain, steer_model)
         self._ss = SteadyStateGains(vehicle)
-        self._slip = SLIP_REFERENCES.index(params.slip_reference)
+        self._slip = ABS_SLIP_REFERENCES.index(params.slip_reference)
+        self._schedule = (params.schedule_from, params.schedule_to)
         self._ff_estimate = params.ff_curvature == "estimate"
         self.reset()
 
@@ -137,6 +144,15 @@ class ABSTracker:
             raise ValueError(f"abs learned state must be finite, got vartheta_hat={vt!r}, p_hat={p!r}")
         self.reset(self.kappa_hat, vt, p)
 
+    def slip_weight(self, v: float) -> float:
+        """"scheduled": the weight of beta_ss(kappa_hat) in the heading reference at v (m/s, > 0), the
+        EKF's beta has 1 - w.  With it kappa_hat moves z3 by v^2*(1 - x), x = (c1 + c2)*B(v)/v (the design:
+        v^2); x >= 1 (below about 10 m/s) would flip the curvature loop's sign (ttc.md sections 9, 11)."""
+        ss = self._ss
+        x = self._c12 * (ss.b0 + ss.b1 * v * v) / v
+        lo, hi = self._schedule
+        return 1.0 if x <= lo else (0.0 if x >= hi else (hi - x) / (hi - lo))
+
     def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput:
         e_y, e_psi, kappa, kappa_rate, v, yaw_rate, beta, _, bank = inp
         if not (_isfinite(e_y + e_psi + kappa + kappa_rate + v + yaw_rate + beta + dt)
@@ -150,6 +166,10 @@ class ABSTracker:
             beta_ref = (ss.b0 + ss.b1 * q) * k_ff + ss.bf * bank
         elif self._slip == 2:
             beta_ref = beta
+        elif self._slip == 3:
+            ss = self._ss
+            w = self.slip_weight(v)
+            beta_ref = w * ((ss.b0 + ss.b1 * q) * k_ff + ss.bf * bank) + (1.0 - w) * beta
         else:
             beta_ref = 0.0
         c12, k1, c3 = self._c12, self._k1, self._c3

@@ -36,15 +36,15 @@ _isfinite = math.isfinite
 
 
 def check_common(prefix: str, c1: float, c2: float, c3: float, feedforward: str,
-                 slip_reference: str, min_speed: float) -> None:
+                 slip_reference: str, min_speed: float, slip_references: tuple[str, ...] = SLIP_REFERENCES) -> None:
     """Validation shared by the BS and ABS parameter sets."""
     for name, value in (("c1", c1), ("c2", c2), ("c3", c3), ("min_speed", min_speed)):
         if not (_isfinite(value) and value > 0.0):
             raise ValueError(f"{prefix}.{name} must be > 0, got {value!r}")
     if feedforward not in FEEDFORWARDS:
         raise ValueError(f"{prefix}.feedforward must be one of {FEEDFORWARDS}, got {feedforward!r}")
-    if slip_reference not in SLIP_REFERENCES:
-        raise ValueError(f"{prefix}.slip_reference must be one of {SLIP_REFERENCES}, got {slip_reference!r}")
+    if slip_reference not in slip_references:
+        raise ValueError(f"{prefix}.slip_reference must be one of {slip_references}, got {slip_reference!r}")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,35 @@
+"""The vehicle-model mismatches that made the ABS cascade leave the road in issue #5's robustness
+sweep (docs/compare.md), each run as `lateral-can compare` runs it (same case, same seed).
+
+Lateral RMS before the fixes, m: at 30 m/s on ttc-ramp-0.003 the lateral limiter's model window cut
+the curve (mass -30 %: 8.9, cornering stiffness +30 %: 5.8; docs/safety.md, the anchored window),
+and the EKF's innovation test disengaged the car (model -30 %: 87); at 10 m/s the curvature loop
+through the heading reference flipped its sign (yaw inertia -30 % 0.73, model -30 % on the sine
+1.66; docs/derivations/ttc.md section 11)."""
+
+import pytest
+
+from lateral_can.compare import build_cases, run_case
+
+CASES = [("ttc-ramp-0.003", 30.0, "mass-30"), ("ttc-ramp-0.003", 30.0, "cornering+30"),
+         ("ttc-ramp-0.003", 30.0, "model-30"), ("ttc-ramp-0.003", 10.0, "yaw_inertia-30"),
+         ("ttc-sine-0.005", 10.0, "model-30")]
+
+
+def row(scenario, speed, perturbation):
+    (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [speed], [perturbation])
+    return run_case(case)
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return {(s, v): row(s, v, "nominal") for s, v in {(s, v) for s, v, _ in CASES}}
+
+
+@pytest.mark.parametrize("scenario, speed, perturbation", CASES)
+def test_model_mismatch_stays_on_the_path(nominal, scenario, speed, perturbation):
+    """Measured: 0.046, 0.035, 0.051, 0.0029 and 0.010 m against nominal 0.019 (30 m/s), 0.0023 and
+    0.0076 m (10 m/s): within 3x of nominal and 6 cm, engaged throughout."""
+    r, n = row(scenario, speed, perturbation), nominal[(scenario, speed)]
+    assert "disengaged_s" not in r["failed"]
+    assert r["lat_err_rms_m"] <= min(3.0 * n["lat_err_rms_m"], 0.06), (r["lat_err_rms_m"], n["lat_err_rms_m"])
