@@ -134,8 +134,8 @@ def test_bank_error_within_1_deg_on_13_19_and_38():
                    "docs/paper_results.md")
 def test_abs_curvature_estimate_within_5_percent_in_4_s():
     """Target: the ABS curvature estimate within 5 % in <= 4 s.  Measured on the seed's ramp to
-    0.003 1/m at 20 m/s: it enters the band at the ramp's end but leaves it until 13.0 s
-    later; from 4 s on the error is 2.8 % on average and 8.3 % at worst."""
+    0.003 1/m at 20 m/s: it enters the band at the ramp's end but leaves it until 13.8 s
+    later; from 4 s on the error is 2.8 % on average and 8.6 % at worst."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
     assert seg["converged_s"] <= 4.0
 
@@ -144,20 +144,20 @@ def test_abs_curvature_estimate_on_average_and_where_it_fails():
     """What the estimate does meet, and the 9 m/s lane of bank-lanes: from 4 s into the seed's
     ramp the mean error is 2.8 % (last second 1.8 %); in the 40 and 35.8 m/s lanes 4.3 and 4.1 %;
     at 8.9 m/s the cascade no longer hunts (the scheduled heading reference, ttc.md section 11)
-    but the estimate is biased by the EKF's side-slip error (mean error 46 %, was 97 % swinging;
-    investigation in docs/paper_results.md)."""
+    but the estimate is biased (mean error 70 % with the slip-bias integral settling, 46 % without,
+    was 97 % swinging; investigation in docs/paper_results.md)."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
     assert seg["err_after_4s_mean_pct"] <= 5.0 and seg["err_last_s_mean_pct"] <= 5.0
     lanes = ev.curvature_segments("bank-lanes")
     assert [round(s["speed"], 1) for s in lanes][:2] == [40.0, 35.8]
     assert all(s["err_after_4s_mean_pct"] <= 5.0 for s in lanes[:2])
-    assert lanes[-1]["speed"] == pytest.approx(8.9) and 30.0 <= lanes[-1]["err_after_4s_mean_pct"] <= 60.0
+    assert lanes[-1]["speed"] == pytest.approx(8.9) and 50.0 <= lanes[-1]["err_after_4s_mean_pct"] <= 90.0
 
 
 def test_curvature_tracking_converges_and_the_yaw_rate_jitters_above_v_kappa():
     """The seed (5.2.2, 5.3.2): the errors converge at constant curvature and the yaw rate does
-    not exceed v*kappa.  Measured: ramp 0.003 lateral error 0.018 m max, 0.004 m in the last
-    second; ramp 0.001 0.015 / 0.008 m.  The yaw rate does exceed v*kappa, by the cascade's
+    not exceed v*kappa.  Measured: ramp 0.003 lateral error 0.015 m max, 0.005 m in the last
+    second; ramp 0.001 0.017 / 0.008 m.  The yaw rate does exceed v*kappa, by the cascade's
     steering jitter: peaks 0.0745 / 0.060, 0.0387 / 0.025 rad/s (true yaw rate; sine 0.005:
     0.091 / 0.075)."""
     for name, final in (("ttc-ramp-0.003", 0.01), ("ttc-ramp-0.001", 0.015)):

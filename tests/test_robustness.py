@@ -5,7 +5,8 @@ Lateral RMS before the fixes, m: at 30 m/s on ttc-ramp-0.003 the lateral limiter
 the curve (mass -30 %: 8.9, cornering stiffness +30 %: 5.8; docs/safety.md, the anchored window),
 and the EKF's innovation test disengaged the car (model -30 %: 87); at 10 m/s the curvature loop
 through the heading reference flipped its sign (yaw inertia -30 % 0.73, model -30 % on the sine
-1.66; docs/derivations/ttc.md section 11)."""
+1.66; docs/derivations/ttc.md section 11).  The slip-bias integral (section 12) is part of the
+figures below."""
 
 import pytest
 
@@ -28,8 +29,8 @@ def nominal():
 
 @pytest.mark.parametrize("scenario, speed, perturbation", CASES)
 def test_model_mismatch_stays_on_the_path(nominal, scenario, speed, perturbation):
-    """Measured: 0.046, 0.035, 0.051, 0.0029 and 0.010 m against nominal 0.019 (30 m/s), 0.0023 and
-    0.0076 m (10 m/s): within 3x of nominal and 6 cm, engaged throughout."""
+    """Measured: 0.037, 0.027, 0.039, 0.0030 and 0.0084 m against nominal 0.017 (30 m/s), 0.0024 and
+    0.0067 m (10 m/s): within 3x of nominal and 6 cm, engaged throughout."""
     r, n = row(scenario, speed, perturbation), nominal[(scenario, speed)]
     assert "disengaged_s" not in r["failed"]
     assert r["lat_err_rms_m"] <= min(3.0 * n["lat_err_rms_m"], 0.06), (r["lat_err_rms_m"], n["lat_err_rms_m"])

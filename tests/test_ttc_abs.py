@@ -14,7 +14,9 @@ from lateral_can.control.feedforward import SteadyStateGains
 from lateral_can.control.interfaces import TTCInput
 from lateral_can.control.ttc_abs import SEED_PARAMS, ABSParams, ABSTracker
 
-DESIGN = ABSParams(feedforward="none", slip_reference="none", dead_zone=0.0, factor_min=0.5, factor_max=2.0)
+OFF = math.inf                  # the slip-bias integral off: the design's laws alone (ttc.md section 12)
+DESIGN = ABSParams(feedforward="none", slip_reference="none", dead_zone=0.0, factor_min=0.5, factor_max=2.0,
+                   slip_integral_time=OFF)
 # The Lyapunov property holds for any positive gains; these faster ones (the previous defaults)
 # make z converge within the short test horizon.  The defaults are checked separately.
 FAST = dataclasses.replace(DESIGN, c1=10.0, c2=10.0, c3=5.0, l1=50.0)
@@ -90,7 +92,8 @@ def znorm(row):
 
 
 def test_lyapunov_seed_gains():
-    seed = dataclasses.replace(SEED_PARAMS, feedforward="none", slip_reference="none", dead_zone=0.0)
+    seed = dataclasses.replace(SEED_PARAMS, feedforward="none", slip_reference="none", dead_zone=0.0,
+                               slip_integral_time=OFF)
     rows = simulate_design_abs(seed, lambda t: (0.003, 0.0), 20.0, 4.0, 1.3 * CO.a22, 0.7 * CO.b2)
     assert never_increases(rows)
     assert znorm(rows[-1]) <= 2e-3 * znorm(rows[0])
@@ -102,7 +105,8 @@ def test_lyapunov_seed_gains():
         (DESIGN, 1.0, 1.0, 1.5),
         (DESIGN, 1.3, 1.3, 1.5),   # a22 and b2 off together: the steady steer a22/b2 is still right
         (DESIGN, 0.7, 0.7, 1.5),
-        (dataclasses.replace(SEED_PARAMS, feedforward="none", slip_reference="none", dead_zone=0.0), 1.3, 0.7, 0.5),
+        (dataclasses.replace(SEED_PARAMS, feedforward="none", slip_reference="none", dead_zone=0.0,
+                             slip_integral_time=OFF), 1.3, 0.7, 0.5),
     ],
     ids=["nominal", "both+30%", "both-30%", "seed-a22+30%-b2-30%"],
 )
@@ -247,6 +251,49 @@ def test_scheduled_slip_reference_blends_measured_below_10_m_s():
         ABSParams(schedule_from=1.0, schedule_to=0.5)
     with pytest.raises(ValueError, match="abs.slip_reference"):
         ABSParams(slip_reference="sometimes")
+
+
+@pytest.mark.parametrize("plant_change", [dict(cf=0.7, cr=0.7), dict(mass=1.3, yaw_inertia=1.3, cf=0.7, cr=0.7)])
+def test_slip_bias_integral_removes_the_steady_offset_of_a_wrong_model(plant_change):
+    """Full linear model, 50 ms actuator lag, 20 m/s, the car's tyres (and mass) off the controller's model:
+    beta_ss(kappa_hat) is wrong, and without the integral e_y settles 1.0 / 2.0 cm off (section 12's steady
+    state x1 = -v (beta - beta_ref)/c1); with it 2e-5 / 4e-5 m after 30 s, b_hat -0.11 / -0.21 deg."""
+    plant = dataclasses.replace(VP, **{k: getattr(VP, k) * f for k, f in plant_change.items()})
+    late = {}
+    for time_constant in (OFF, 5.0):
+        ctrl = ABSTracker(ABSParams(slip_integral_time=time_constant), VP)
+        rows = simulate_full(ctrl, ramp, 20.0, duration=40.0, plant=plant, lag=0.05)
+        late[time_constant] = max(abs(r[1]) for r in rows if r[0] >= 30.0)
+        assert (ctrl.slip_bias == 0.0) == (time_constant == OFF)
+    assert late[OFF] >= 0.009 and late[5.0] <= 1e-4, late
+    assert -0.3 < math.degrees(ctrl.slip_bias) < -0.05
+
+
+def test_slip_bias_bound_freeze_and_speed_scaling():
+    p = ABSParams(dead_zone=0.0)
+    off_path = TTCInput(0.5, 0.0, 0.0, 0.0, 20.0, 0.0)         # 0.5 m off, held: b_hat runs to its bound
+    ctrl = ABSTracker(p, VP)
+    ctrl.step(0.01, off_path)
+    # one step: b_hat' = -(c1/(T v)) x1 = -(5/(5*20))*0.5 = -0.025 rad/s
+    assert ctrl.slip_bias == pytest.approx(-0.025 * 0.01, rel=1e-12)
+    for _ in range(5000):
+        ctrl.step(0.01, off_path)
+    assert ctrl.slip_bias == -p.slip_bias_max
+    ctrl.step(0.01, TTCInput(-0.5, 0.0, 0.0, 0.0, 20.0, 0.0), adapt=False)   # frozen with the other laws
+    assert ctrl.slip_bias == -p.slip_bias_max
+    fast = ABSTracker(p, VP)
+    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 25.0, 0.0))   # up to 25 m/s it integrates, above it holds
+    assert fast.slip_bias == pytest.approx(-5.0 / (5.0 * 25.0) * 0.5 * 0.01, rel=1e-12)
+    held = fast.slip_bias
+    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 25.01, 0.0))
+    assert fast.slip_bias == held
+    ctrl.reset()
+    assert ctrl.slip_bias == 0.0
+    for kwargs, field in (({"slip_integral_time": 0.0}, "abs.slip_integral_time"),
+                          ({"slip_integral_speed": math.nan}, "abs.slip_integral_speed"),
+                          ({"slip_bias_max": -1.0}, "abs.slip_bias_max")):
+        with pytest.raises(ValueError, match=field):
+            ABSParams(**kwargs)
 
 
 def test_params_validated():

@@ -24,7 +24,13 @@ has V3' = -c1*z1^2 - c2*z2^2 - c3*z3^2 (v and kappa constant).  Added against dr
 
 The feedforward replaces the *nominal* design model's steady state -a22_n*kappa/b2_n,
 so the adaptation can still trim the steady steer (-p_hat*vartheta_hat*kappa_hat) when the
-feedforward's model is off.  Derivation: docs/derivations/ttc.md.
+feedforward's model is off.
+
+Heading reference x2 = v*(e_psi - beta_ref - b_hat): beta_ref "scheduled" (ttc.md section 11)
+is beta_ss(kappa_hat) where that keeps the curvature loop's sign through z3 and the EKF's beta
+below about 10 m/s; b_hat' = -(c1/(T*v))*x1 up to 25 m/s (section 12) removes the steady offset
+x1 = -v*(beta - beta_ref)/c1 that any error of beta_ref leaves.  Derivation:
+docs/derivations/ttc.md.
 """
 
 from __future__ import annotations
@@ -67,6 +73,9 @@ class ABSParams:
     slip_reference: str = "scheduled"   # "none", "steady_state", "measured" (as in BSParams), "scheduled"
     schedule_from: float = 0.5  # "scheduled": steady_state while x = (c1 + c2)*B(v)/v <= schedule_from,
     schedule_to: float = 1.0    #   measured from x >= schedule_to, linear between (B = dbeta_ss/dkappa)
+    slip_integral_time: float = 5.0     # s, time constant of the slip bias b_hat (math.inf: off; ttc.md s. 12)
+    slip_integral_speed: float = 25.0   # m/s: above it b_hat holds (the under-damped loop of ttc.md s. 9)
+    slip_bias_max: float = math.radians(1.0)   # rad, |b_hat| <= slip_bias_max
     min_speed: float = 1.0      # m/s
 
     def __post_init__(self) -> None:
@@ -74,6 +83,12 @@ class ABSParams:
                      ABS_SLIP_REFERENCES)
         if not (_isfinite(self.schedule_from + self.schedule_to) and 0.0 <= self.schedule_from < self.schedule_to):
             raise ValueError("abs.schedule_from and abs.schedule_to must be finite with 0 <= schedule_from < schedule_to")
+        if not self.slip_integral_time > 0.0:
+            raise ValueError(f"abs.slip_integral_time must be > 0 (math.inf: off), got {self.slip_integral_time!r}")
+        for name in ("slip_integral_speed", "slip_bias_max"):
+            value = getattr(self, name)
+            if not (_isfinite(value) and value > 0.0):
+                raise ValueError(f"abs.{name} must be > 0, got {value!r}")
         for name in ("l1", "l2", "l3", "l1_speed", "kappa_max", "factor_min"):
             value = getattr(self, name)
             if not (_isfinite(value) and value > 0.0):
@@ -120,6 +135,7 @@ class ABSTracker:
         self._ss = SteadyStateGains(vehicle)
         self._slip = ABS_SLIP_REFERENCES.index(params.slip_reference)
         self._schedule = (params.schedule_from, params.schedule_to)
+        self._bias = (c1 / params.slip_integral_time, params.slip_integral_speed, params.slip_bias_max)
         self._ff_estimate = params.ff_curvature == "estimate"
         self.reset()
 
@@ -131,6 +147,7 @@ class ABSTracker:
         self.kappa_hat = min(max(kappa_hat, -k), k)
         self.vartheta_hat = min(max(vt, self._vt_lo), self._vt_hi)
         self.p_hat = min(max(p, self._p_lo), self._p_hi)
+        self.slip_bias = 0.0
         self.last_delta = 0.0
 
     def learned_state(self) -> dict[str, float]:
@@ -174,7 +191,7 @@ class ABSTracker:
             beta_ref = 0.0
         c12, k1, c3 = self._c12, self._k1, self._c3
         x1 = e_y
-        x2 = v * (e_psi - beta_ref)
+        x2 = v * (e_psi - beta_ref - self.slip_bias)
         x3 = -v * yaw_rate
         phi = x3 / v
         theta1_hat = q * kh
@@ -195,6 +212,10 @@ class ABSTracker:
             vt_new = vth + dt * self._g2 * phi * z3
             p_new = ph - dt * self._g3 * self._sign_b2 * ubar * z3
             self.kappa_hat = k_new
+            gain, v_max, b_max = self._bias        # b_hat' = -(c1/(T v)) x1 up to v_max
+            if v <= v_max:
+                b = self.slip_bias - dt * gain / v * x1
+                self.slip_bias = b_max if b > b_max else (-b_max if b < -b_max else b)
             self.vartheta_hat = self._vt_lo if vt_new < self._vt_lo else (self._vt_hi if vt_new > self._vt_hi else vt_new)
             self.p_hat = self._p_lo if p_new < self._p_lo else (self._p_hi if p_new > self._p_hi else p_new)
         ff = self._ff.steer(k_ff, kappa_hat_rate if self._ff_estimate else kappa_rate, v, bank)
