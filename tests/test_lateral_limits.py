@@ -585,3 +585,28 @@ def test_the_limiter_in_the_loop_does_not_wind_up_the_ttc():
     spec = {"name": "engage-offset", "mode": "cascade", "duration": 6.0, "speed": 20.0, "initial": {"e_y": 0.1}}
     result = run(spec, SimConfig())
     assert result.metrics["lat_err_max_m"] <= 0.11 and result.metrics["lat_err_final_m"] <= 0.02
+
+
+def test_the_chain_anchors_the_window_every_tick_engaged_or_not():
+    """The chain hands the limiter the measured angle and accelerometer at every tick, also while
+    off.  A car that reads 0.4 m/s^2 more than the model says of its 10 deg at 20 m/s: after 3 s
+    off the window's felt acceleration of that angle is the car's, 1.512 against 1.516 m/s^2 (the
+    EKF's bank estimate, -2.65 deg, explains most of the 0.4, the correction e = 0.092 the rest); an
+    engagement keeps e, a chain reset clears it."""
+    from lateral_can.chain import ChainInput
+    chain = Chain()
+    lim = chain.limiter
+    theta, v = 10.0 * DEG, 20.0
+    lim.reset(theta)
+    a_model = lim.step(DT, theta, v, 0.0).lat_accel        # 1.116 m/s^2 on a flat road
+    inp = ChainInput(a_model / v, a_model + 0.4, v, theta, 0.0, mode=Mode.OFF)
+    for _ in range(300):
+        out = chain.step(DT, inp)
+    e = lim.correction
+    lim.reset(theta)
+    felt = lim.step(DT, theta, v, out.bank_angle).lat_accel
+    assert 0.05 < e < 0.4 and felt == pytest.approx(a_model + 0.4, abs=0.03)
+    chain.step(DT, inp._replace(mode=Mode.CASCADE))
+    assert abs(lim.correction - e) < 0.01
+    chain.reset()
+    assert lim.correction == 0.0
