@@ -49,6 +49,11 @@ _isfinite = math.isfinite
 ABS_SLIP_REFERENCES = (*SLIP_REFERENCES, "scheduled")
 
 
+def _blend(x: float, lo: float, hi: float) -> float:
+    """1 for x <= lo, 0 for x >= hi, linear between."""
+    return 1.0 if x <= lo else (0.0 if x >= hi else (hi - x) / (hi - lo))
+
+
 @dataclass(frozen=True)
 class ABSParams:
     """Defaults are retuned for the cascade behind a lagging steering actuator (docs/derivations/ttc.md,
@@ -166,9 +171,7 @@ class ABSTracker:
         EKF's beta has 1 - w.  With it kappa_hat moves z3 by v^2*(1 - x), x = (c1 + c2)*B(v)/v (the design:
         v^2); x >= 1 (below about 10 m/s) would flip the curvature loop's sign (ttc.md sections 9, 11)."""
         ss = self._ss
-        x = self._c12 * (ss.b0 + ss.b1 * v * v) / v
-        lo, hi = self._schedule
-        return 1.0 if x <= lo else (0.0 if x >= hi else (hi - x) / (hi - lo))
+        return _blend(self._c12 * (ss.b0 + ss.b1 * v * v) / v, *self._schedule)
 
     def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput:
         e_y, e_psi, kappa, kappa_rate, v, yaw_rate, beta, _, bank = inp
@@ -178,17 +181,18 @@ class ABSTracker:
         kh, vth, ph = self.kappa_hat, self.vartheta_hat, self.p_hat
         q = v * v
         k_ff = kh if self._ff_estimate else kappa
-        if self._slip == 1:
-            ss = self._ss
-            beta_ref = (ss.b0 + ss.b1 * q) * k_ff + ss.bf * bank
-        elif self._slip == 2:
+        slip = self._slip
+        if slip == 2:
             beta_ref = beta
-        elif self._slip == 3:
-            ss = self._ss
-            w = self.slip_weight(v)
-            beta_ref = w * ((ss.b0 + ss.b1 * q) * k_ff + ss.bf * bank) + (1.0 - w) * beta
-        else:
+        elif slip == 0:
             beta_ref = 0.0
+        else:                                   # beta_ss(kappa_hat), scheduled against the EKF's beta
+            ss = self._ss
+            slope = ss.b0 + ss.b1 * q           # B(v) = dbeta_ss/dkappa
+            beta_ref = slope * k_ff + ss.bf * bank
+            if slip == 3:
+                w = _blend(self._c12 * slope / v, *self._schedule)
+                beta_ref = w * beta_ref + (1.0 - w) * beta
         c12, k1, c3 = self._c12, self._k1, self._c3
         x1 = e_y
         x2 = v * (e_psi - beta_ref - self.slip_bias)
@@ -212,12 +216,12 @@ class ABSTracker:
             vt_new = vth + dt * self._g2 * phi * z3
             p_new = ph - dt * self._g3 * self._sign_b2 * ubar * z3
             self.kappa_hat = k_new
+            self.vartheta_hat = self._vt_lo if vt_new < self._vt_lo else (self._vt_hi if vt_new > self._vt_hi else vt_new)
+            self.p_hat = self._p_lo if p_new < self._p_lo else (self._p_hi if p_new > self._p_hi else p_new)
             gain, v_max, b_max = self._bias        # b_hat' = -(c1/(T v)) x1 up to v_max
             if v <= v_max:
                 b = self.slip_bias - dt * gain / v * x1
                 self.slip_bias = b_max if b > b_max else (-b_max if b < -b_max else b)
-            self.vartheta_hat = self._vt_lo if vt_new < self._vt_lo else (self._vt_hi if vt_new > self._vt_hi else vt_new)
-            self.p_hat = self._p_lo if p_new < self._p_lo else (self._p_hi if p_new > self._p_hi else p_new)
         ff = self._ff.steer(k_ff, kappa_hat_rate if self._ff_estimate else kappa_rate, v, bank)
         design = self._design_gain * k_ff
         delta += ff - design

@@ -151,7 +151,7 @@ class LateralLimiter:
         self._lat = _NAN
 
     def forget(self) -> None:
-        """Clear the correction e (the estimators were reset: a new car or a gap in the inputs)."""
+        """Clear the correction e (Chain.reset: everything starts again)."""
         self._e = 0.0
 
     @property
