@@ -230,7 +230,7 @@ LIGHT = replace(CAR, mass=0.7 * CAR.mass)       # the controller's model 30 % li
 
 def true_accel(theta, v):
     """The felt acceleration the real car (CAR) has in steady state at steering-wheel angle theta, flat road."""
-    return v * v * theta / RATIO / (SS.d0 + SS.d1 * v * v)
+    return v * v * kappa_of(theta, v, 0.0)
 
 
 def test_model_error_moves_the_model_only_window_the_anchored_one_keeps_3_m_s2():
@@ -243,7 +243,7 @@ def test_model_error_moves_the_model_only_window_the_anchored_one_keeps_3_m_s2()
     assert true_accel(edge, v) == pytest.approx(2.528, abs=0.001)
 
     lim = LateralLimiter(L_MAX, LIGHT)
-    theta_car = 2.9 / true_accel(1.0, v)            # the car holds 2.9 m/s^2 on a curve
+    theta_car = theta_for(2.9, v)                   # the car holds 2.9 m/s^2 on a curve
     for _ in range(1000):
         lim.observe(DT, theta_car, 2.9, v, 0.0)
     light = SteadyStateGains(LIGHT)
