@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from lateral_can.models.eps import EpsParams
+from lateral_can.numeric import FrozenParams
 
 _LUMPED = EpsParams()
 _new = tuple.__new__
@@ -50,7 +51,7 @@ def _check(prefix: str, obj: object, positive: tuple[str, ...], nonneg: tuple[st
 
 
 @dataclass(frozen=True)
-class SteeringParams:
+class SteeringParams(FrozenParams):
     """Gear mechanics at the pinion scale; totals default to EpsParams (J, b, F)."""
 
     inertia: float = _LUMPED.inertia          # kg m^2, J_p + J_r
@@ -185,7 +186,7 @@ class EpsState(enum.IntEnum):
 
 
 @dataclass(frozen=True)
-class EpsControllerParams:
+class EpsControllerParams(FrozenParams):
     """The EPS control unit: what the car maker hard-codes (seed 4.2.5)."""
 
     torque_limit: float = _LUMPED.torque_limit  # N m at the pinion (about 1.5 N m motor torque)

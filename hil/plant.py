@@ -35,8 +35,9 @@ from lateral_can.profiles import profile
 
 from .eps import _ACTIVE, _FAULT, _OFF, _READY, EpsController, EpsControllerParams, SteeringGear, SteeringParams
 from .road import Road
-from .sensors import Sample, SensorParams, Sensors, Truth
+from .sensors import Sample, SensorParams, Sensors, Store, Truth
 from .vehicle import Body, CarParams
+from lateral_can.numeric import FrozenParams
 
 MODES = {"off": 0, "angle": 1, "cascade": 2}
 _INITIAL = ("beta", "yaw_rate", "e_y", "e_psi", "theta", "rate")
@@ -45,7 +46,7 @@ _DEG = math.pi / 180.0
 
 
 @dataclass(frozen=True)
-class EmulatorParams:
+class EmulatorParams(FrozenParams):
     car: CarParams = field(default_factory=CarParams)
     steering: SteeringParams = field(default_factory=SteeringParams)
     ecu: EpsControllerParams = field(default_factory=EpsControllerParams)
@@ -74,7 +75,7 @@ class StepResult(NamedTuple):
 
 class Emulator:
     def __init__(self, scenario: Mapping, params: EmulatorParams = EmulatorParams(), seed: int = 0,
-                 roles: Collection[str] | None = None, store: object | None = None) -> None:
+                 roles: Collection[str] | None = None, store: Store | None = None) -> None:
         """`roles`: the sensor roles to produce (None: all); the others are not sampled, and
         each produced sample is the one the full set gives (the same noise draw).  `store`: the
         samples go into it (a role store: index, values, times; the latest value per role and
@@ -203,7 +204,7 @@ class Emulator:
         if k >= n_end:
             return _new(StepResult, (out, self.truth()))
         (hjp, bp, fkp, fsp, nfsp, hjr, br, fkr, fsr, nfsr, gap_b, ngap, kg, cg, stop, nstop, timeout, ramp, nramp,
-         dz, ndz, kd, limit, nlimit, grad, ngrad, alpha, n_body, hb, drv) = self._loop
+         dz, ndz, kd, limit, nlimit, grad, ngrad, alpha, n_body, hb, constant) = self._loop
         never = n_end + 1
         road, sample, gap = self._road, sensors.sample, sensors.gap
         driver, road_at, body_step, inv_ratio = road.driver, road.at, self.body.step, self._inv_ratio
@@ -215,7 +216,8 @@ class Emulator:
             k_cur = max(k, int(cur[2] / h) - 1)
             while not k_cur * h >= cur[2]:
                 k_cur += 1
-        driven = drv is None
+        driven = constant is None
+        drv = 0.0 if constant is None else constant
         r, f, xa = self._r, self._f, self._xa
         tau_a, slope = f[3], f[4]
         theta, w, x, wr = gear.theta, gear.rate, gear.rack, gear.rack_rate
@@ -306,9 +308,9 @@ class Emulator:
             if k == k_event:
                 k += 1
                 if k == k_body:
-                    road = road_at(k * h)
-                    f = body_step(hb, r, road, x * inv_ratio, f)
-                    r, xa, tau_a, slope = road, x, f[3], f[4]
+                    now = road_at(k * h)
+                    f = body_step(hb, r, now, x * inv_ratio, f)
+                    r, xa, tau_a, slope = now, x, f[3], f[4]
                     self._r, self._f, self._xa = r, f, xa
                     k_body += n_body
                 if k == k_sample:
@@ -334,10 +336,10 @@ def _fresh_until(k: int, tq: float, h: float, timeout: float, never: int) -> int
     EpsController's test), at most `never`; k if it already has (or tq is -inf or NaN)."""
     if not tq > -math.inf:
         return k
-    n = (tq + timeout) / h
-    if not n < never:
+    due = (tq + timeout) / h
+    if not due < never:
         return never
-    n = max(k, int(n) - 1)
+    n = max(k, int(due) - 1)
     while n > k and (n - 1) * h - tq > timeout:
         n -= 1
     while n * h - tq <= timeout and n < never:

@@ -25,9 +25,10 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
+from lateral_can.numeric import FrozenParams
 
 _D = math.pi / 180.0
 _BATCH = 4096
@@ -37,7 +38,7 @@ _NEVER = 1 << 62     # a step count no run reaches
 
 
 @dataclass(frozen=True)
-class Channel:
+class Channel(FrozenParams):
     noise: float = 0.0       # 1 sigma, SI
     bias: float = 0.0        # constant offset, SI
     resolution: float = 0.0  # quantisation step, SI (the DBC factor); 0: none
@@ -52,7 +53,7 @@ class Channel:
 
 
 @dataclass(frozen=True)
-class Group:
+class Group(FrozenParams):
     """One message's timing and the roles it carries."""
 
     period: float                 # s
@@ -78,7 +79,7 @@ def _groups() -> tuple[Group, ...]:
 
 
 @dataclass(frozen=True)
-class SensorParams:
+class SensorParams(FrozenParams):
     """Noise, bias and resolution per role (resolutions: dbc/lateral_can.dbc), and the timing."""
 
     yaw_rate: Channel = Channel(0.002, 0.0005, 0.01 * _D)           # rad/s
@@ -149,6 +150,14 @@ Sample = tuple[str, float, float]   # (role, t, value), SI
 Source = Callable[[], float]        # the true value of a role at the plant's current state
 
 
+class Store(Protocol):
+    """Where samples go (lateral_can's RoleStore): the latest value and its time per role."""
+
+    index: Mapping[str, int]
+    values: list[float]
+    times: list[float]
+
+
 class Sensors:
     """Samples the roles due at a plant step; deterministic for a seed.
 
@@ -156,12 +165,11 @@ class Sensors:
     plant's current state), so sampling builds nothing per instant.  `roles` limits what
     is produced (None: every role of the groups); the noise draws of the others are still
     taken, in order, so each produced sample is the one the full set gives, bit for bit.
-    With a `store` (an object with `index` {role: i}, `values` and `times` lists, as
-    lateral_can's RoleStore) each sample is written there instead, the latest per role, and
+    With a `store` each sample is written there instead, the latest per role, and
     only roles the store has are produced."""
 
     def __init__(self, params: SensorParams, h: float, sources: Mapping[str, Source], seed: int = 0,
-                 roles: Collection[str] | None = None, store: object | None = None) -> None:
+                 roles: Collection[str] | None = None, store: Store | None = None) -> None:
         self.params = params
         self._h = h
         if roles is not None and set(roles) - set(ROLES):

@@ -19,12 +19,13 @@ from typing import NamedTuple
 
 from lateral_can.models.tire import TireParams
 from lateral_can.models.vehicle import G, VehicleParams
+from lateral_can.numeric import FrozenParams
 
 _new = tuple.__new__
 
 
 @dataclass(frozen=True)
-class CarParams:
+class CarParams(FrozenParams):
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     tire: TireParams = field(default_factory=TireParams)
     friction_coefficient: float = 1.0   # mu: each axle's force saturates at mu*F_z

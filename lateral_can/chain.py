@@ -40,7 +40,7 @@ from .control.baselines import LqrParams, LqrTracker, PurePursuitParams, PurePur
 from .control.interfaces import NAN, SACInput, SACOutput, TTCInput, TTCOutput
 from .control.merge import MergeParams, MergePath
 from .control.pid import PidParams, PidSAC
-from .control.reference import ReferenceFilter, ReferenceParams
+from .control.reference import Reference, ReferenceFilter, ReferenceParams
 from .control.smc import FgSmcParams, FixedGainSMC, VariableGainSMC, VgSmcParams
 from .control.ttc_abs import ABSParams, ABSTracker
 from .control.ttc_bs import BSParams, BSTracker
@@ -49,7 +49,7 @@ from .estimation.path_predictor import PathPredictor, PathPredictorParams
 from .estimation.smo import SlidingModeObserver, SmoParams, SmoResult
 from .models.eps import EpsParams
 from .models.vehicle import VehicleParams
-from .numeric import new_tuple
+from .numeric import FrozenParams, new_tuple
 from .safety.lateral_limits import LateralLimiter, LateralLimits
 
 # name -> (class, its parameter dataclass); constructors take (params, model[, ...])
@@ -75,7 +75,7 @@ class Mode(enum.IntEnum):
 
 
 @dataclass(frozen=True)
-class ChainParams:
+class ChainParams(FrozenParams):
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     eps: EpsParams = field(default_factory=EpsParams)
     ttc: str = "abs"
@@ -156,9 +156,14 @@ class Chain:
         self._cut = False          # the lateral limiter cut the last tick's command: the TTC does not adapt
         self.merge = MergePath(params.merge)
 
+    def blocks(self) -> dict[str, Any]:
+        """The chain's blocks by attribute name."""
+        return {"ekf": self.ekf, "smo": self.smo, "ttc": self.ttc, "sac": self.sac, "reference": self.reference,
+                "angle_reference": self.angle_reference, "path": self.path, "limiter": self.limiter,
+                "angle_limiter": self.angle_limiter, "merge": self.merge}
+
     def reset(self) -> None:
-        for block in (self.ekf, self.smo, self.ttc, self.sac, self.reference, self.angle_reference, self.path,
-                      self.limiter, self.angle_limiter, self.merge):
+        for block in self.blocks().values():
             block.reset()
         self.limiter.forget()
         self._mode = Mode.OFF
@@ -206,7 +211,7 @@ class Chain:
         limits = lim[1]
         self._cut = limits != 0
         if limits:
-            ref = (lim[0], (lim[0] - previous) / dt, 0.0)
+            ref = new_tuple(Reference, (lim[0], (lim[0] - previous) / dt, 0.0))
         sac = self.sac.step(dt, new_tuple(SACInput, (ref[0], ref[1], ref[2], steer_angle, obs)), adapt)
         torque, sac_valid = sac[0], sac[1]
         limit = self._limit

@@ -61,8 +61,8 @@ class DbcConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    ttc: str = ChainParams.ttc      # trajectory tracking controller (cascade mode)
-    sac: str = ChainParams.sac      # steering angle controller
+    ttc: str = ChainParams().ttc    # trajectory tracking controller (cascade mode)
+    sac: str = ChainParams().sac    # steering angle controller
     rate_hz: float = 100.0          # chain tick rate
     timer: str = "auto"             # tick timer: timerfd, loop (asyncio.sleep), auto (timerfd where available)
 
@@ -189,7 +189,20 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
 
 def _fields(cls: type) -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls) if f.init}
+    return {f.name: _hint(hints[f.name], f.default) for f in dataclasses.fields(cls) if f.init}
+
+
+def _hint(hint: Any, default: Any) -> Any:
+    """The field's type.  A compiled (mypyc) dataclass keeps `type` for a generic annotation
+    (tuple[float, float], Optional[float]); the default then tells it: a tuple its elements'
+    types, None an optional number (the only kind of None default in the parameters)."""
+    if hint is not type:
+        return hint
+    if isinstance(default, tuple):
+        return tuple[tuple(_hint(type, x) if isinstance(x, tuple) else type(x) for x in default)]
+    if default is None:
+        return typing.Optional[float]
+    return type(default)
 
 
 def _name_the_key(section: str, values: Mapping[str, tuple[Any, str]], exc: ValueError) -> str:

@@ -115,7 +115,7 @@ def model_fingerprint(chain) -> str:
 
 def learning_blocks(chain) -> dict[str, Any]:
     """The chain's blocks that expose learned state, by attribute name."""
-    return {name: block for name, block in vars(chain).items()
+    return {name: block for name, block in chain.blocks().items()
             if hasattr(block, "learned_state") and hasattr(block, "load_learned_state")}
 
 

@@ -110,7 +110,9 @@ _KINDS = {"constant": _constant, "ramp": _ramp, "sine": _sine, "square": _square
 
 def profile(spec: Mapping | Sequence[Mapping] | float | int) -> ProfileFn:
     """Build a profile from its spec; a number is a constant, a list is a sum."""
-    if isinstance(spec, (int, float)) and not isinstance(spec, bool):
+    if isinstance(spec, bool):
+        raise ValueError("a profile is a number, a table or a list of tables, not a boolean")
+    if isinstance(spec, (int, float)):
         return _constant({"value": spec})
     if isinstance(spec, Mapping):
         kind = spec.get("kind")

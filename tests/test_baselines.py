@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from same import same
 from lateral_can.control.baselines import (
     LqrParams,
     LqrTracker,
@@ -301,7 +302,7 @@ def test_bad_input_is_invalid_and_holds_the_last_good_output(name):
     for dt, inp in BAD:
         out = c.step(dt, inp)
         assert not out.valid and out.delta_des == good.delta_des and out.delta_ff == good.delta_ff
-    assert ALL[name]().step(DT, GOOD) == c.step(DT, GOOD)       # state untouched by bad steps
+    assert same(ALL[name]().step(DT, GOOD), c.step(DT, GOOD))   # state untouched by bad steps
     c.reset()
     assert c.step(DT, GOOD._replace(v=0.0)).delta_des == 0.0
 
@@ -323,7 +324,7 @@ def test_yaw_and_beta_inputs_checked_where_used():
 
 @pytest.mark.parametrize("name", list(ALL))
 def test_adapt_flag_changes_nothing(name):
-    assert ALL[name]().step(DT, GOOD, adapt=False) == ALL[name]().step(DT, GOOD, adapt=True)
+    assert same(ALL[name]().step(DT, GOOD, adapt=False), ALL[name]().step(DT, GOOD, adapt=True))
 
 
 @pytest.mark.parametrize("factory, field", [

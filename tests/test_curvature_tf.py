@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from same import same
 from lateral_can.estimation.curvature_tf import CurvatureTfParams, CurvatureTransferEstimator, bin_model
 from lateral_can.models.vehicle import VehicleParams, derivatives, steady_state
 
@@ -114,7 +115,7 @@ def test_bad_samples_are_refused_and_do_not_touch_the_table(runs):
                 (T, 0.0, 0.01, 0.01), (-T, 20.0, 0.01, 0.01), (3 * T, 20.0, 0.01, 0.01)]:
         res = est.step(*bad)
         assert not res.valid and res.bin == -1
-    assert est.to_dict() == before
+    assert same(est.to_dict(), before)
     feed(est, 20.0, runs[20.0][1000:])
     assert est.dc_gain(est.bin_index(20.0)) == pytest.approx(true_gain(20.0), rel=1e-3)
 
@@ -129,7 +130,7 @@ def test_small_inputs_and_out_of_range_speeds_do_not_update(runs):
         assert est.step(T, 20.0, 0.0, 0.0005).bin == -1          # straight driving: |delta| < min_input
     for _ in range(200):
         assert est.step(T, 45.0, 0.05, 0.01).bin == -1           # above the table
-    assert est.to_dict()["bins"] == before["bins"]
+    assert same(est.to_dict()["bins"], before["bins"])
 
 
 def test_table_export_import_round_trip(noisy):

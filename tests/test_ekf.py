@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from lateral_can.config import load_config
 from lateral_can.estimation.ekf import EkfOutput, EkfParams, LateralEkf
 from lateral_can.models import vehicle as veh
 from lateral_can.models.vehicle import VehicleParams
@@ -320,13 +321,19 @@ def test_covariance_blow_up_resets_and_recovers(drive):
     assert bank_error_deg(out, {"t": drive["t"][501:1100], "bank": drive["bank"][501:1100]}, 9.0, 11.0) <= 1.0
 
 
-@pytest.mark.parametrize("field,value", [("q", (1.0, 1.0, 1.0)), ("q", (1.0, -1.0, 1.0, 1.0)),
+@pytest.mark.parametrize("field,value", [("q", (1.0, -1.0, 1.0, 1.0)),
                                          ("p0", (1.0, 0.0, 1.0, 1.0)), ("r_lat_accel", 0.0),
                                          ("r_speed", math.nan), ("min_speed", -1.0), ("q_step", 0.0),
                                          ("max_std", (1.0, 1.0, math.inf, 1.0))])
 def test_params_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"ekf.{field}"):
         replace(EkfParams(), **{field: value})
+
+
+def test_a_q_of_the_wrong_length_is_refused_naming_the_key():
+    """The configuration checks the shape (a compiled EkfParams itself raises TypeError for it)."""
+    with pytest.raises(ValueError, match="ekf.q"):
+        load_config(overrides=["ekf.q=[1, 1, 1]"])
 
 
 # ---------------------------------------------------------------- model, Jacobian, discretisation

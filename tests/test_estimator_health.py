@@ -3,9 +3,7 @@
 import collections
 import math
 import random
-import statistics
 import sys
-import timeit
 
 import numpy as np
 import pytest
@@ -14,7 +12,7 @@ from hypothesis import strategies as st
 
 from hil.plant import Emulator
 from lateral_can.chain import Chain, Mode
-from lateral_can.estimation.ekf import EkfOutput, EkfParams, LateralEkf
+from lateral_can.estimation.ekf import EkfOutput, EkfParams
 from lateral_can.estimation.smo import SmoResult
 from lateral_can.inputs import InputReader
 from lateral_can.safety import estimator_health as eh
@@ -22,6 +20,7 @@ from lateral_can.safety.estimator_health import EstimatorHealth, EstimatorHealth
 from lateral_can.safety.flags import Fault
 from lateral_can.scenarios import Scenario, load
 from lateral_can.sim import SimConfig, role_store
+from timing import cost_in_loops
 
 DEG = math.pi / 180.0
 DT = 0.01
@@ -275,20 +274,14 @@ def test_closed_loop_sensor_faults_detected_within_6_ticks(scenario, fault):
 
 
 def test_step_cost():
-    """About 1.5 us in EKF-step units of 8.9 us (docs/performance.md): 0.17 of the EKF's step.  The machine is
-    shared: timed in alternation with the EKF, both grow alike under load."""
+    """About 1.5 us against 3.9 us for the plain 100-iteration loop (docs/performance.md): bound 0.7 loops.
+    The machine is shared: timed in alternation with the loop, both grow alike under load."""
     if sys.gettrace() is not None:
         pytest.skip("timing under a tracer (coverage)")
     mon = EstimatorHealth()
     e, s = ekf_out(), GOOD_SMO
-    ekf = LateralEkf()
-    ekf.step(DT, 0.1, 2.0, 20.0, 0.01)
-    step, ekf_step = mon.step, ekf.step
-    ours, ref = [], []
-    for _ in range(15):
-        ours.append(timeit.timeit(lambda: step(e, s), number=1000) / 1000)
-        ref.append(timeit.timeit(lambda: ekf_step(DT, 0.1, 2.0, 20.0, 0.01), number=1000) / 1000)
-    assert statistics.median(ours) < 0.3 * statistics.median(ref)
+    step = mon.step
+    assert cost_in_loops(lambda: step(e, s), number=1000, rounds=15) < 0.7
 
 
 def test_health_is_a_namedtuple_with_the_documented_fields():

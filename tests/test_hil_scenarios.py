@@ -39,8 +39,9 @@ def test_hil_never_imports_the_controller():
         for name in imported_modules(path):
             assert not name.startswith(FORBIDDEN), f"{path.name} imports {name}"
             if name.startswith("lateral_can") and name != "lateral_can":
-                # physics, profiles, and the vehicle interface's codec (what a car's ECUs speak)
-                assert name.startswith(("lateral_can.models", "lateral_can.profiles", "lateral_can.can")), \
+                # physics, profiles, the numeric helpers, and the vehicle interface's codec (what a car's ECUs speak)
+                assert name.startswith(("lateral_can.models", "lateral_can.profiles", "lateral_can.numeric",
+                                        "lateral_can.can")), \
                     f"{path.name}: {name}"
     # and at run time: importing and running hil loads none of them
     code = ("import sys, hil, hil.scenario; from hil import Emulator; "

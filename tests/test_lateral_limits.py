@@ -1,9 +1,7 @@
 """ISO 11270 lateral limits on the commanded steering angle (lateral_can/safety/lateral_limits.py)."""
 
 import math
-import statistics
 import sys
-import timeit
 from dataclasses import replace
 
 import numpy as np
@@ -14,13 +12,13 @@ from hypothesis import strategies as st
 from hil.plant import Emulator
 from lateral_can.chain import Chain, Mode
 from lateral_can.control.feedforward import SteadyStateGains
-from lateral_can.estimation.ekf import LateralEkf
 from lateral_can.inputs import InputReader
 from lateral_can.models.vehicle import G, VehicleParams, bank_angle
 from lateral_can.safety.flags import Limit
 from lateral_can.safety.lateral_limits import LateralLimiter, LateralLimits, LimitedAngle
 from lateral_can.scenarios import Scenario, load, names
 from lateral_can.sim import Recorder, SimConfig, failed_criteria, role_store, run
+from timing import cost_in_loops
 
 DEG = math.pi / 180.0
 DT = 0.01
@@ -561,20 +559,15 @@ def test_angle_mode_requests_under_the_iso_limits(name):
 
 
 def test_step_cost():
-    """About 1.7 us (pass-through) to 2.2 us (ISO clips) in EKF-step units of 8.9 us (docs/performance.md): 0.19
-    and 0.25 of the EKF's step.  The machine is shared: timed in alternation with the EKF, both grow alike."""
+    """About 1.7 us (pass-through) to 2.2 us (ISO clips) against 3.9 us for the plain 100-iteration loop
+    (docs/performance.md): bound 0.9 loops.  Timed in alternation with the loop, both grow alike under load."""
     if sys.gettrace() is not None:
         pytest.skip("timing under a tracer (coverage)")
     lim = LateralLimiter()
     lim.reset(0.0)
-    ekf = LateralEkf()
-    ekf.step(DT, 0.1, 2.0, 20.0, 0.01)
-    step, ekf_step = lim.step, ekf.step
-    ours, ref = [], []
-    for _ in range(15):
-        ours.append(timeit.timeit(lambda: (step(DT, 2.0, 20.0, 0.05), step(DT, -2.0, 20.0, 0.05)), number=1000) / 2000)
-        ref.append(timeit.timeit(lambda: ekf_step(DT, 0.1, 2.0, 20.0, 0.01), number=1000) / 1000)
-    assert statistics.median(ours) < 0.4 * statistics.median(ref)
+    step = lim.step
+    assert cost_in_loops(lambda: (step(DT, 2.0, 20.0, 0.05), step(DT, -2.0, 20.0, 0.05)), number=1000, rounds=15,
+                         per_call=2) < 0.9
 
 
 def test_the_limiter_in_the_loop_does_not_wind_up_the_ttc():

@@ -12,6 +12,7 @@ import can
 import cantools
 import pytest
 
+from same import same
 from lateral_can.can.codec import Codec
 from lateral_can.can.signal_map import SignalMapError, load_interface, parse_signal_map
 
@@ -123,7 +124,7 @@ def test_shadow_with_the_logs_command_is_the_live_service_to_the_bit(demo_log):
     rp, result, ticks = replay_ticks(path, ReplayParams("shadow", "log"))
     assert len(ticks) == len(live) == int(DEMO_S * 100)
     assert [t for t, _ in ticks] == [t for t, _ in live]          # tick k at t0 + k*dt, as the scheduler
-    assert all(a == b for (_, a), (_, b) in zip(ticks, live))      # inputs, chain output, safety: every field
+    assert all(same(a, b) for (_, a), (_, b) in zip(ticks, live))  # inputs, chain output, safety: every field
     torque = np.array([r.safety.torque for _, r in live])
     assert np.max(np.abs(torque)) > 3.0 and sum(r.safety.active for _, r in live) > 250   # it steered
     # the recorded command (the service's own 0x2E0 frames, 0.01 N m steps) beside ours
@@ -136,8 +137,8 @@ def test_shadow_with_the_logs_command_is_the_live_service_to_the_bit(demo_log):
 def test_estimate_mode_reproduces_the_live_estimates_to_the_bit(demo_log):
     path, live = demo_log
     _, result, ticks = replay_ticks(path, ReplayParams("estimate"))
-    assert all((a.out.ekf, a.out.obs, a.out.beta, a.out.bank_angle, a.out.disturbance) ==
-               (b.out.ekf, b.out.obs, b.out.beta, b.out.bank_angle, b.out.disturbance)
+    assert all(same((a.out.ekf, a.out.obs, a.out.beta, a.out.bank_angle, a.out.disturbance),
+                    (b.out.ekf, b.out.obs, b.out.beta, b.out.bank_angle, b.out.disturbance))
                for (_, a), (_, b) in zip(ticks, live))
     assert all(r.safety.torque == 0.0 and not r.safety.active for _, r in ticks)   # nothing engaged
     tr = result.trace
@@ -166,7 +167,7 @@ def test_each_tick_equals_a_controller_stepped_on_the_same_decoded_inputs(demo_l
         while i < len(frames) and frames[i].timestamp <= t + TIME_RESOLUTION:
             codec.decode(frames[i], frames[i].timestamp)
             i += 1
-        assert ctl.step(t, 0.01, 0.0, True, codec.faulted_messages()) == r, k
+        assert same(ctl.step(t, 0.01, 0.0, True, codec.faulted_messages()), r), k
     assert i == len(frames)
 
 

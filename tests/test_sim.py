@@ -1,34 +1,30 @@
 """The in-process closed loop: the roles it produces, determinism by seed, the recorder."""
 
+import math
+
 import numpy as np
 import pytest
 
+from same import same
+from lateral_can.chain import Mode
 from lateral_can.inputs import InputReader
 from lateral_can.scenarios import load, service_config
 from lateral_can.sim import READ_ROLES, Recorder, SimConfig, failed_criteria, role_store, run
 
 
-class _Recording(dict):
-    """A role index that notes every role looked up in it."""
-
-    def __init__(self, items):
-        super().__init__(items)
-        self.asked: set[str] = set()
-
-    def get(self, key, default=None):
-        self.asked.add(key)
-        return super().get(key, default)
-
-    def __getitem__(self, key):
-        self.asked.add(key)
-        return super().__getitem__(key)
-
-
 def test_the_reader_reads_only_the_roles_the_sim_produces():
-    store = role_store()
-    store.index = _Recording(store.index)
-    InputReader(store)
-    assert store.index.asked and store.index.asked <= set(READ_ROLES), store.index.asked - set(READ_ROLES)
+    """The roles outside READ_ROLES change nothing the reader hands on (fresh 0.5 or NaN long stale), in
+    angle and cascade mode (leaving any role but the command out of READ_ROLES fails this)."""
+    for mode in (Mode.ANGLE, Mode.CASCADE):
+        results = []
+        for other, when in ((0.5, 1.0), (math.nan, -1e9)):
+            store = role_store()
+            for role in store.index:
+                read = role in READ_ROLES
+                store.set(role, (float(mode) if role == "command_mode" else 0.01) if read else other, 1.0 if read else when)
+            results.append(InputReader(store).read(1.01, 0.0))
+        assert same(results[0], results[1]), mode
+    assert len(READ_ROLES) < len(role_store().index)
 
 
 def short(name, seconds):

@@ -103,10 +103,11 @@ def test_engagement_starts_from_zero_torque_and_respects_the_rate_limit():
 def test_adaptation_frozen_while_not_active():
     car = Car()
     car.run(5)
-    ttc_state = repr(vars(car.controller.chain.ttc))
+    ttc = car.controller.chain.ttc                         # ABS: its adaptive laws and the slip-bias integral
+    state = (ttc.kappa_hat, ttc.vartheta_hat, ttc.p_hat, ttc._bias)
     car.values["path_lat_error"] = 1.0
     car.run(50)                                            # READY: the TTC does not run, nothing adapts
-    assert repr(vars(car.controller.chain.ttc)) == ttc_state
+    assert (ttc.kappa_hat, ttc.vartheta_hat, ttc.p_hat, ttc._bias) == state
 
 
 def test_driver_override_ramps_down_at_the_down_rate_and_hands_over():

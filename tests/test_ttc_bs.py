@@ -8,6 +8,7 @@ import timeit
 
 import pytest
 
+from same import same
 from lateral_can.control.interfaces import TTCInput
 from lateral_can.control.ttc_bs import BSParams, BSTracker
 from lateral_can.models.vehicle import VehicleParams, derivatives, path_error_derivatives
@@ -195,12 +196,12 @@ def test_other_feedforwards_steady_error(ff, slip, late_min, late_max):
 )
 def test_bad_input_holds_last_output(dt, inp):
     ctrl = BSTracker(BSParams(), VP)
-    assert ctrl.step(dt, inp) == (0.0, False, *ctrl.step(dt, inp)[2:])
+    assert same(ctrl.step(dt, inp), (0.0, False, *ctrl.step(dt, inp)[2:]))
     good = ctrl.step(0.01, TTCInput(0.1, 0.01, 0.002, 0.0, 20.0, 0.03))
     assert good.valid and good.delta_des != 0.0
     bad = ctrl.step(dt, inp)
     assert not bad.valid and bad.delta_des == good.delta_des
-    assert ctrl.step(0.01, TTCInput(0.1, 0.01, 0.002, 0.0, 20.0, 0.03)) == good
+    assert same(ctrl.step(0.01, TTCInput(0.1, 0.01, 0.002, 0.0, 20.0, 0.03)), good)
 
 
 def test_params_validated():

@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from ..models.eps import EpsParams
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 from .interfaces import SACInput, SACOutput
 
 
@@ -48,7 +48,7 @@ def abs_law(
 
 
 @dataclass(frozen=True)
-class AbsSacParams:
+class AbsSacParams(FrozenParams):
     c1: float = 40.0                # 1/s, z1 pole (Lyapunov coefficient)
     c2: float = 50.0                # 1/s, z2 damping (Lyapunov coefficient)
     gamma1: float = 0.5             # weight of phi1~^2 in V2; 1/gamma1 = 2 (rad/s)^-2 adaptation rate of b/J

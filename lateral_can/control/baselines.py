@@ -23,7 +23,7 @@ import numpy as np
 import scipy.linalg
 
 from ..models.vehicle import VehicleParams
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 from .feedforward import SteadyStateGains
 from .interfaces import NAN, TTCInput, TTCOutput
 
@@ -64,7 +64,7 @@ class _Baseline:
 
 
 @dataclass(frozen=True)
-class StanleyParams:
+class StanleyParams(FrozenParams):
     """delta = delta_ff + (e_psi - psi_ss) + atan(k*e_fa/(v_soft + v)) + k_yaw*(v*kappa - psi').
 
     feedforward selects (delta_ff, psi_ss): "none" (0, 0); "kinematic"
@@ -122,7 +122,7 @@ class StanleyTracker(_Baseline):
 
 
 @dataclass(frozen=True)
-class PurePursuitParams:
+class PurePursuitParams(FrozenParams):
     """L_d = clip(k_ld*v, min_lookahead, max_lookahead); delta = atan(2*L*y_t/L_d^2)."""
 
     k_ld: float = 0.5                 # s, look-ahead time
@@ -177,7 +177,7 @@ class PurePursuitTracker(_Baseline):
 
 
 @dataclass(frozen=True)
-class LqrParams:
+class LqrParams(FrozenParams):
     """Discrete LQR, cost sum(x'Qx + r_delta*delta^2) per step, x = [e_y, e_psi, beta, psi'].
 
     Defaults: 1 m lateral error costs as much as 0.5 rad heading error
@@ -262,7 +262,8 @@ class LqrTracker(_Baseline):
         speeds = params.speeds()
         gains = np.vstack([dlqr_gain(vehicle, float(v), params) for v in speeds])
         self.speeds = tuple(float(v) for v in speeds)
-        self.table = tuple(tuple(float(k) for k in row) for row in gains)
+        self.table: tuple[tuple[float, float, float, float], ...] = tuple(
+            (float(k[0]), float(k[1]), float(k[2]), float(k[3])) for k in gains)
         self._v0, self._inv_dv, self._n = self.speeds[0], 1.0 / params.v_grid_step, len(self.speeds)
         self._ss = SteadyStateGains(vehicle)
         self.reset()

@@ -112,8 +112,9 @@ class Feedforward:
 
     def _dynamic(self, kappa: float, kappa_rate: float, v: float, bank_accel: float = 0.0) -> float:
         """The identified model has no bank input: the bank's share comes from the vehicle model."""
-        ss = self._ss
-        delta = self._model.steer_for(kappa, kappa_rate, v)
+        ss, model = self._ss, self._model
+        assert model is not None    # __init__ refuses "dynamic" without one
+        delta = model.steer_for(kappa, kappa_rate, v)
         if not math.isfinite(delta):
             delta = (ss.d0 + ss.d1 * v * v) * kappa
         return delta + ss.df * bank_accel

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
+from ..numeric import FrozenParams
 
 # Extremes of the basis functions' derivatives over [0, 1] (tests/test_merge.py checks them on a grid).
 A2, B2 = 10.0 / math.sqrt(3.0), 3.9403
@@ -39,7 +40,7 @@ _GROW = 1.1
 
 
 @dataclass(frozen=True)
-class MergeParams:
+class MergeParams(FrozenParams):
     max_accel: float = 1.5    # m/s^2 the merge itself may need (ISO 11270: 3.0 in all)
     max_jerk: float = 2.5     # m/s^3 (ISO 11270: 5.0)
     min_time: float = 1.0     # s, the shortest merge

@@ -15,12 +15,12 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 from ..models.eps import EpsParams
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 from .interfaces import NAN, SACInput, SACOutput
 
 
 @dataclass(frozen=True)
-class PidParams:
+class PidParams(FrozenParams):
     kp: float = 300.0                              # N m/rad
     ki: float = 2000.0                           # N m/(rad s)
     kd: float = 3.0                                # N m s/rad

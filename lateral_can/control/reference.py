@@ -24,11 +24,11 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 
 
 @dataclass(frozen=True)
-class ReferenceParams:
+class ReferenceParams(FrozenParams):
     bandwidth: float = 30.0     # w, rad/s: 10-90 % rise time 3.36/w = 0.11 s
     max_rate: float = 12.0      # rad/s, bound on theta_r' (the EPS reaches about 11 rad/s)
     angle_bandwidth: float = 20.0   # w in angle mode, rad/s (module doc)

@@ -18,29 +18,30 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import ClassVar, Optional
+from typing import Optional
 
 from ..models.eps import EpsParams
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 from .interfaces import SACInput, SACOutput
 
 # Per-tick fraction of S the boundary-layer term removes, eta(Phi) dt / (J Phi).
 BOUNDARY_LAYER_STEP_GAIN = 0.5
 
 
+_MAY_BE_ZERO = frozenset({"k2"})  # VgSmcParams.k2 = 0 gives the fixed-gain law
+
+
 @dataclass(frozen=True)
-class SmcParams:
+class SmcParams(FrozenParams):
     lam: float = 50.0                            # lambda, 1/s (4.2.5)
     boundary_layer: Optional[float] = None       # Phi, rad/s; None: derived per dt (module doc)
-
-    _may_be_zero: ClassVar[tuple[str, ...]] = ()
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name == "boundary_layer" and value is None:
                 continue
-            zero_ok = f.name in self._may_be_zero
+            zero_ok = f.name in _MAY_BE_ZERO
             if not (isinstance(value, (int, float)) and isfinite(value) and (value >= 0.0 if zero_ok else value > 0.0)):
                 raise ValueError(f"sac.{f.name} must be {'>= 0' if zero_ok else '> 0'}, got {value!r}")
 
@@ -49,8 +50,6 @@ class SmcParams:
 class VgSmcParams(SmcParams):
     k1: float = 10.0      # N m (4.2.5)
     k2: float = 0.001     # N m s^2/rad^2 (4.2.5); 0 gives the fixed-gain law
-
-    _may_be_zero: ClassVar[tuple[str, ...]] = ("k2",)
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from ..numeric import new_tuple
+from ..numeric import FrozenParams, new_tuple
 from ..models.vehicle import VehicleParams
 from .feedforward import Feedforward, SteadyStateGains, SteerModel
 from .interfaces import TTCInput, TTCOutput
@@ -55,7 +55,7 @@ def _blend(x: float, lo: float, hi: float) -> float:
 
 
 @dataclass(frozen=True)
-class ABSParams:
+class ABSParams(FrozenParams):
     """Defaults are retuned for the cascade behind a lagging steering actuator (docs/derivations/ttc.md,
     sections 6 and 8);
     ``SEED_PARAMS`` holds the seed's 5.3.2 values."""

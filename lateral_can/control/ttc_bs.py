@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..numeric import new_tuple
+from ..numeric import FrozenParams, new_tuple
 from ..models.vehicle import VehicleParams
 from .feedforward import FEEDFORWARDS, Feedforward, SteadyStateGains, SteerModel
 from .interfaces import TTCInput, TTCOutput
@@ -48,7 +48,7 @@ def check_common(prefix: str, c1: float, c2: float, c3: float, feedforward: str,
 
 
 @dataclass(frozen=True)
-class BSParams:
+class BSParams(FrozenParams):
     c1: float = 5.0             # 1/s, Lyapunov coefficients (5.2 gives none; same as ABSParams:
     c2: float = 5.0             # 1/s   faster gains lose stability behind the SAC and a 30 ms EPS lag,
     c3: float = 3.0             # 1/s   docs/derivations/ttc.md section 8)

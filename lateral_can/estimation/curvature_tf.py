@@ -45,7 +45,7 @@ from typing import NamedTuple
 
 from scipy import signal
 
-from ..numeric import isfinite
+from ..numeric import FrozenParams, isfinite
 from .rls import RecursiveLeastSquares, RlsParams
 
 
@@ -54,7 +54,7 @@ def _default_edges() -> tuple[float, ...]:
 
 
 @dataclass(frozen=True)
-class CurvatureTfParams:
+class CurvatureTfParams(FrozenParams):
     speed_edges: tuple[float, ...] = field(default_factory=_default_edges)  # m/s, bin i = [edges[i], edges[i+1])
     sample_time: float = 0.01             # s, T of the discrete model (5.69)
     dt_tolerance: float = 0.25            # steps with |dt - T| > tolerance*T are refused and restart the history

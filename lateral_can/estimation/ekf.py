@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from ..models.vehicle import G, BicycleCoefficients, VehicleParams, bank_angle
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 
 _asin = math.asin
 
@@ -52,7 +52,7 @@ Vec4 = tuple[float, float, float, float]
 
 
 @dataclass(frozen=True)
-class EkfParams:
+class EkfParams(FrozenParams):
     """Noise model, validity limits and divergence bounds of the observer.
 
     q: process noise variances per ``q_step`` seconds for (beta rad^2, psi' (rad/s)^2,

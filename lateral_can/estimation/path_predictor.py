@@ -18,11 +18,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 
 
 @dataclass(frozen=True)
-class PathPredictorParams:
+class PathPredictorParams(FrozenParams):
     max_age: float = 0.3    # s, a frame older than this is not extrapolated
 
     def __post_init__(self) -> None:

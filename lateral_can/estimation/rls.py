@@ -30,11 +30,11 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
-from ..numeric import isfinite
+from ..numeric import FrozenParams, isfinite
 
 
 @dataclass(frozen=True)
-class RlsParams:
+class RlsParams(FrozenParams):
     n: int                                  # number of parameters
     forgetting: float = 1.0                 # lambda in (0, 1]; 1 = no forgetting
     initial_covariance: float = 1.0e3       # P0 = initial_covariance * I

@@ -34,7 +34,7 @@ import numpy as np
 import scipy.linalg
 
 from ..models.eps import SEED_B_OVER_J, EpsParams
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 
 SEED_GAINS = (10.0, 50.0)              # L, section 4.2.1
 SEED_Q = ((1.0, 0.0), (0.0, 1000.0))   # Q, section 4.2.1
@@ -109,7 +109,7 @@ def design_smo(b_over_j: float = SEED_B_OVER_J, gains: Optional[Sequence[float]]
 
 
 @dataclass(frozen=True)
-class SmoParams:
+class SmoParams(FrozenParams):
     gains: tuple[float, float] = SEED_GAINS    # L
     q: tuple[tuple[float, float], tuple[float, float]] = SEED_Q
     dw_guess: tuple[float, float] = SEED_DW_GUESS

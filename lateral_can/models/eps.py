@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from ..numeric import FrozenParams
 
 SEED_B_OVER_J = 75.415  # 1/s, section 4.2.3
 
 
 @dataclass(frozen=True)
-class EpsParams:
+class EpsParams(FrozenParams):
     inertia: float = 0.05                          # J, kg m^2 at the pinion
     damping: float = 0.05 * SEED_B_OVER_J          # b, N m s/rad
     friction: float = 1.0                          # F, N m Coulomb friction

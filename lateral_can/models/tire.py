@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from ..numeric import FrozenParams
 
 
 @dataclass(frozen=True)
-class TireParams:
+class TireParams(FrozenParams):
     trail_d: float = 0.03        # D_T, m: pneumatic trail at zero slip
     trail_c: float = 1.2         # C_T
     trail_b: float = 19.0        # B_T, 1/rad

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
+from ..numeric import FrozenParams
 
 G = 9.80665  # m/s^2
 
@@ -43,7 +44,7 @@ class BicycleCoefficients(NamedTuple):
 
 
 @dataclass(frozen=True)
-class VehicleParams:
+class VehicleParams(FrozenParams):
     """Mid-size sedan defaults (about 1.6 t, 2.8 m wheelbase, slightly understeering)."""
 
     mass: float = 1600.0           # kg

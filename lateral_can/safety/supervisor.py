@@ -22,7 +22,7 @@ from ..chain import ChainOutput, Mode
 from ..inputs import TickInput
 from ..models.vehicle import VehicleParams
 from ..numeric import new_tuple
-from .engagement import ACTIVE, FAULT, RAMP_DOWN, Engagement, State
+from .engagement import ACTIVE, FAULT, OFF, RAMP_DOWN, Engagement, State, Transition
 from .estimator_health import EstimatorHealth, EstimatorHealthParams
 from .flags import Fault
 from .override import DriverOverride, OverrideParams
@@ -35,6 +35,7 @@ EPS_READY, EPS_ACTIVE, EPS_FAULT = 1, 2, 3
 (_STALE, _BUS_SILENT, _BAD_FRAMES, _IMPLAUSIBLE, _ESTIMATOR, _BUS_ERROR, _OVERRUN, _EPS, _CHAIN) = (
     int(f) for f in (Fault.STALE, Fault.BUS_SILENT, Fault.BAD_FRAMES, Fault.IMPLAUSIBLE, Fault.ESTIMATOR,
                      Fault.BUS_ERROR, Fault.OVERRUN, Fault.EPS, Fault.CHAIN))
+_IDLE = Transition(OFF, Mode.OFF, False, None)   # before the first tick
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ class Supervisor:
         self._eps_away = False
         self._eps = math.nan
         self._torque = 0.0         # the gate's last output
-        self._transition = None
+        self._transition = _IDLE
 
     def before(self, dt: float, inp: TickInput, lateness: float = 0.0, bus_ok: bool = True,
                bad_frames: bool = False) -> Decision:
