@@ -1,0 +1,68 @@
+"""Build hook: the numeric core and the plant emulator compiled with mypyc (docs/performance.md).
+
+Compiled: the blocks of the chain (models, estimation, control, chain.py), the tick's input
+reader and controller, and the emulator's plant.  Plain Python: the safety layer (it runs as
+the source its coverage and mutation tests of issue #4 measured), the shell, the CLI.  A
+compiled module computes what its source does, to the bit (tests/test_compiled.py).
+
+LATERAL_CAN_PURE=1 at install time builds plain Python only; a machine without a C compiler
+gets plain Python too, with a warning.
+"""
+
+import os
+
+from setuptools import setup
+from setuptools.command.build_ext import build_ext
+from setuptools.errors import CCompilerError, CompileError, ExecError, PlatformError
+
+COMPILED = [
+    "lateral_can/numeric.py",
+    "lateral_can/models/eps.py",
+    "lateral_can/models/tire.py",
+    "lateral_can/models/vehicle.py",
+    "lateral_can/estimation/curvature_tf.py",
+    "lateral_can/estimation/ekf.py",
+    "lateral_can/estimation/path_predictor.py",
+    "lateral_can/estimation/rls.py",
+    "lateral_can/estimation/smo.py",
+    "lateral_can/control/abs_sac.py",
+    "lateral_can/control/baselines.py",
+    "lateral_can/control/feedforward.py",
+    "lateral_can/control/interfaces.py",
+    "lateral_can/control/merge.py",
+    "lateral_can/control/pid.py",
+    "lateral_can/control/reference.py",
+    "lateral_can/control/smc.py",
+    "lateral_can/control/ttc_abs.py",
+    "lateral_can/control/ttc_bs.py",
+    "lateral_can/chain.py",
+    "lateral_can/inputs.py",
+    "lateral_can/controller.py",
+    "lateral_can/profiles.py",
+    "hil/eps.py",
+    "hil/plant.py",
+    "hil/road.py",
+    "hil/sensors.py",
+    "hil/vehicle.py",
+]
+
+
+class OptionalBuildExt(build_ext):
+    """Plain Python, with a warning, where the extensions cannot be compiled."""
+
+    def run(self) -> None:
+        try:
+            super().run()
+        except (CCompilerError, CompileError, ExecError, PlatformError, OSError) as exc:
+            print(f"WARNING: lateral-can's compiled modules could not be built ({exc}); "
+                  "installing plain Python (about 1.5x slower, the same results)")
+
+
+def extensions() -> list:
+    if os.environ.get("LATERAL_CAN_PURE"):
+        return []
+    from mypyc.build import mypycify
+    return mypycify(["--ignore-missing-imports", "--follow-imports=silent", *COMPILED], group_name="lateral_can_native")
+
+
+setup(ext_modules=extensions(), cmdclass={"build_ext": OptionalBuildExt})

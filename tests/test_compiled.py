@@ -1,0 +1,102 @@
+"""The compiled build (setup.py: mypyc) against its Python source: the same numbers, to the bit.
+
+The source runs in a subprocess under LATERAL_CAN_PURE=1 (lateral_can/_source.py), the
+compiled build here; each closed loop's whole trace and metrics must be equal (NaN equal to
+NaN).  A different rounding anywhere in the chain or the plant shows within a few ticks.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from importlib.machinery import EXTENSION_SUFFIXES
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lateral_can.chain import ChainParams
+from lateral_can.scenarios import load, service_config
+from lateral_can.sim import SimConfig, run
+from same import same
+
+ROOT = Path(__file__).resolve().parent.parent
+PURE = bool(os.environ.get("LATERAL_CAN_PURE"))
+
+
+def compiled_modules() -> list[str]:
+    """setup.py's COMPILED, as module names."""
+    tree = ast.parse((ROOT / "setup.py").read_text())
+    paths = next(ast.literal_eval(node.value) for node in tree.body
+                 if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "COMPILED")
+    return [p.removesuffix(".py").replace("/", ".") for p in paths]
+
+
+def _is_extension(module: str) -> bool:
+    return importlib.import_module(module).__file__.endswith(tuple(EXTENSION_SUFFIXES))
+
+
+RUN = """
+import json, sys
+from dataclasses import replace
+import numpy as np
+import lateral_can.chain
+from lateral_can.scenarios import load, service_config
+from lateral_can.sim import SimConfig, run
+assert lateral_can.chain.__file__.endswith(".py"), lateral_can.chain.__file__
+name, ttc, sac, out = sys.argv[1:]
+spec = load(name)
+config = service_config(spec)
+chain = replace(config.chain, ttc=ttc, sac=sac, ttc_params=None, sac_params=None) if ttc else config.chain
+result = run(spec, SimConfig(chain=chain, safety=config.safety))
+np.savez(out, **result.trace)
+json.dump(result.metrics, open(out + ".json", "w"))
+"""
+
+
+def _chain(config, ttc: str, sac: str) -> ChainParams:
+    return replace(config.chain, ttc=ttc, sac=sac, ttc_params=None, sac_params=None) if ttc else config.chain
+
+
+def test_the_compiled_build_is_in_use():
+    """Every module setup.py compiles is imported as its extension (pip install -e . builds them)."""
+    if PURE:
+        pytest.skip("LATERAL_CAN_PURE: the source is in use")
+    modules = compiled_modules()
+    assert len(modules) >= 20 and "lateral_can.chain" in modules and "hil.plant" in modules
+    assert [m for m in modules if not _is_extension(m)] == []
+    assert not _is_extension("lateral_can.safety.torque_gate")      # the safety layer runs as its source
+
+
+@pytest.mark.parametrize("name, ttc, sac", [
+    ("ttc-ramp-0.003", "", ""),          # ABS TTC + VG SMC, the default
+    ("bank-lanes", "", ""),              # 76 s, 38 deg bank, the ABS's scheduled reference
+    ("sac-square-18", "", ""),           # angle mode
+    ("ttc-sine-0.005", "lqr", "abs"),    # a baseline TTC, the ABS SAC
+    ("ttc-sine-0.01", "bs", "fg_smc"),
+    ("ttc-ramp-0.001", "stanley", "pid"),
+])
+def test_compiled_and_source_agree_to_the_bit(tmp_path, name, ttc, sac):
+    if PURE:
+        pytest.skip("LATERAL_CAN_PURE: no compiled build to compare")
+    out = str(tmp_path / "source")
+    env = {**os.environ, "LATERAL_CAN_PURE": "1"}
+    proc = subprocess.run([sys.executable, "-c", RUN, name, ttc, sac, out], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    spec = load(name)
+    config = service_config(spec)
+    ours = run(spec, SimConfig(chain=_chain(config, ttc, sac), safety=config.safety))
+    theirs = np.load(out + ".npz")
+    assert sorted(theirs.files) == sorted(ours.trace)
+    differ = [k for k in ours.trace if not np.array_equal(ours.trace[k], theirs[k], equal_nan=True)]
+    assert differ == [], f"first difference at row {np.argmax(ours.trace[differ[0]] != theirs[differ[0]])}"
+    timed = ("tick_work_p99_us", "tick_work_p50_us")                 # wall-clock figures
+    source = json.loads(Path(out + ".json").read_text())
+    assert same({k: v for k, v in ours.metrics.items() if k not in timed}, {k: v for k, v in source.items() if k not in timed})
+    assert len(source) == len(ours.metrics) > len(timed) + 10
