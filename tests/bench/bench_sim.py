@@ -21,7 +21,7 @@ import time
 from hil import Emulator
 from lateral_can.can.signal_map import load_interface
 from lateral_can.controller import Controller
-from lateral_can.scenarios import load
+from lateral_can.scenarios import load, service_config
 from lateral_can.sim import Recorder, SimConfig, role_store
 
 
@@ -31,13 +31,15 @@ def wall(args: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def parts(name: str, config: SimConfig = SimConfig()) -> dict[str, float]:
-    """Median us per tick of each part of the sim loop."""
+def parts(name: str) -> dict[str, float]:
+    """Median us per tick of each part of the sim loop (the scenario's settings, as `sim` applies them)."""
     spec = load(name)
+    service = service_config(spec)
+    config = SimConfig(chain=service.chain, safety=service.safety)
     store = role_store(config.signal_map)
     emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles, store=store)
     _, smap = load_interface(config.signal_map)
-    controller = Controller(store, config.chain, config.safety, {n: r.message for n, r in smap.roles.items()})
+    controller = Controller(store, config.chain, config.safety, smap)
     rec, read, clock, dt = Recorder(), controller.reader.read, time.perf_counter, config.dt
     spent: dict[str, list[float]] = {k: [] for k in ("emulator", "controller", "(reader)", "recorder")}
     torque, active, sent_at = 0.0, False, -math.inf
