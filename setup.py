@@ -55,7 +55,7 @@ class OptionalBuildExt(build_ext):
             super().run()
         except (CCompilerError, CompileError, ExecError, PlatformError, OSError) as exc:
             print(f"WARNING: lateral-can's compiled modules could not be built ({exc}); "
-                  "installing plain Python (about 1.5x slower, the same results)")
+                  "installing plain Python (sim about 1.7x slower, the same results)")
 
 
 def extensions() -> list:
