@@ -69,7 +69,9 @@ def test_the_compiled_build_is_in_use():
         pytest.skip("LATERAL_CAN_PURE: the source is in use")
     modules = compiled_modules()
     assert len(modules) >= 20 and "lateral_can.chain" in modules and "hil.plant" in modules
-    assert [m for m in modules if not _is_extension(m)] == []
+    source = [m for m in modules if not _is_extension(m)]
+    assert source == [], ("imported from source: the install fell back to plain Python (no C compiler?) or is "
+                          "older than setup.py's list; pip install -e . again, or test the source with LATERAL_CAN_PURE=1")
     assert not _is_extension("lateral_can.safety.torque_gate")      # the safety layer runs as its source
 
 
