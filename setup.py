@@ -47,6 +47,11 @@ COMPILED = [
 ]
 
 
+def _plain_python(why: object) -> None:
+    print(f"WARNING: lateral-can's compiled modules could not be built ({why}); "
+          "installing plain Python (sim about 1.7x slower, the same results)")
+
+
 class OptionalBuildExt(build_ext):
     """Plain Python, with a warning, where the extensions cannot be compiled."""
 
@@ -54,15 +59,19 @@ class OptionalBuildExt(build_ext):
         try:
             super().run()
         except (CCompilerError, CompileError, ExecError, PlatformError, OSError) as exc:
-            print(f"WARNING: lateral-can's compiled modules could not be built ({exc}); "
-                  "installing plain Python (sim about 1.7x slower, the same results)")
+            _plain_python(exc)
 
 
 def extensions() -> list:
     if os.environ.get("LATERAL_CAN_PURE"):
         return []
-    from mypyc.build import mypycify
-    return mypycify(["--ignore-missing-imports", "--follow-imports=silent", *COMPILED], group_name="lateral_can_native")
+    try:
+        from mypyc.build import mypycify
+        return mypycify(["--ignore-missing-imports", "--follow-imports=silent", *COMPILED],
+                        group_name="lateral_can_native")
+    except (ImportError, SystemExit) as exc:      # no mypyc, or its type check refused a module
+        _plain_python(f"mypyc: {exc!r}")
+        return []
 
 
 setup(ext_modules=extensions(), cmdclass={"build_ext": OptionalBuildExt})
