@@ -31,13 +31,13 @@ from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+from lateral_can.numeric import FrozenParams
 from lateral_can.profiles import profile
 
 from .eps import _ACTIVE, _FAULT, _OFF, _READY, EpsController, EpsControllerParams, SteeringGear, SteeringParams
 from .road import Road
 from .sensors import Sample, SensorParams, Sensors, Store, Truth
 from .vehicle import Body, CarParams
-from lateral_can.numeric import FrozenParams
 
 MODES = {"off": 0, "angle": 1, "cascade": 2}
 _INITIAL = ("beta", "yaw_rate", "e_y", "e_psi", "theta", "rate")

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
 import numpy as np
+
 from lateral_can.numeric import FrozenParams
 
 _D = math.pi / 180.0

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
+
 from ..numeric import FrozenParams
 
 # Extremes of the basis functions' derivatives over [0, 1] (tests/test_merge.py checks them on a grid).

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
 from ..numeric import FrozenParams
 
 SEED_B_OVER_J = 75.415  # 1/s, section 4.2.3

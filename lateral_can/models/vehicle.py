@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
+
 from ..numeric import FrozenParams
 
 G = 9.80665  # m/s^2
