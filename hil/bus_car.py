@@ -28,12 +28,12 @@ from pathlib import Path
 import can
 
 from lateral_can.can.codec import Codec
+from lateral_can.can.signal_map import REFERENCE_MAP as DEFAULT_MAP
 from lateral_can.can.signal_map import load_interface
 
 from .faults import FaultInjector, parse_faults
 from .plant import Emulator, EmulatorParams
 
-DEFAULT_MAP = Path(__file__).resolve().parents[1] / "dbc" / "lateral_can.map.toml"
 
 
 class BusCar:

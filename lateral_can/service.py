@@ -33,6 +33,7 @@ import can
 
 from .can.bus import BusLink, bus_opener
 from .can.codec import Codec
+from .can.signal_map import REFERENCE_MAP as DEFAULT_MAP
 from .can.signal_map import load_interface
 from .chain import Mode
 from .config import ServiceConfig
@@ -47,7 +48,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("lateral_can.service")
 
-DEFAULT_MAP = Path(__file__).resolve().parents[1] / "dbc" / "lateral_can.map.toml"
 # LATERAL_STATUS.STATE (dbc/lateral_can.dbc)
 STATE_CODES = {State.OFF: 0, State.READY: 1, State.RAMP_DOWN: 4, State.FAULT: 5}
 ACTIVE_CODES = {Mode.ANGLE: 2, Mode.CASCADE: 3}

@@ -24,6 +24,7 @@ from hil.plant import Emulator, EmulatorParams
 from hil.sensors import Truth
 
 from .can.codec import RoleStore
+from .can.signal_map import REFERENCE_MAP as DEFAULT_MAP
 from .can.signal_map import SignalMap, load_interface
 from .chain import ChainParams
 from .controller import Controller
@@ -31,7 +32,6 @@ from .safety.supervisor import SafetyParams
 from .scenarios import Scenario
 
 DEG = 180.0 / math.pi
-DEFAULT_MAP = Path(__file__).resolve().parents[1] / "dbc" / "lateral_can.map.toml"
 # The roles the tick reads (InputReader): the emulator samples only these; the noise of the
 # others is still drawn, so the run is the one with every role, bit for bit.  A reader of
 # more roles (a supervisor) adds them here; tests/test_sim.py checks both.

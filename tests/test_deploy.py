@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from hil.scenario import SCENARIO_DIR
+from lateral_can.can.signal_map import REFERENCE_MAP
 from lateral_can.cli import main
 from lateral_can.config import SYSTEM_CONFIG, load_config, service_config_path
 from lateral_can.log_setup import JournalFormatter, formatter, is_journal, syslog_priority
@@ -64,7 +66,20 @@ def test_the_shipped_unit_is_package_data_and_the_command_prints_it():
     assert unit_text("--network") == (DEPLOY / "80-can0.network").read_text()
     import tomllib
     data = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    assert data["tool"]["setuptools"]["package-data"]["lateral_can"] == ["deploy/*.service", "deploy/*.network"]
+    assert {"deploy/*.service", "deploy/*.network"} <= set(data["tool"]["setuptools"]["package-data"]["lateral_can"])
+
+
+def test_a_wheel_carries_the_reference_interface_and_the_scenarios():
+    """package-data covers what the service and the emulator open by default: lateral_can/dbc is the
+    repository's dbc/ (a symbolic link), hil/scenarios the scenarios.  (A wheel built and installed
+    outside the tree ran `lateral-can sim -s ttc-ramp-0.003` to PASSED, 2026-12-14.)"""
+    import tomllib
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    shipped = {p.resolve() for package, patterns in data.items() for pattern in patterns
+               for p in (ROOT / package).glob(pattern)}
+    assert (ROOT / "lateral_can" / "dbc").is_symlink()
+    assert {REFERENCE_MAP.resolve(), REFERENCE_MAP.with_name("lateral_can.dbc").resolve()} <= shipped
+    assert set(SCENARIO_DIR.resolve().glob("*.toml")) <= shipped and len(list(SCENARIO_DIR.glob("*.toml"))) >= 13
 
 
 def test_the_network_example_brings_up_can0_at_500_kbit():

@@ -39,7 +39,12 @@ from cantools.database.can import Database, Message, Signal
 
 from .checksums import REGISTRY as CHECKSUMS
 
+# The reference vehicle interface (dbc/lateral_can.dbc and its map).  lateral_can/dbc is the
+# repository's dbc/ (a symbolic link), so an installed wheel carries the files too.
+REFERENCE_MAP = Path(__file__).resolve().parents[1] / "dbc" / "lateral_can.map.toml"
+
 __all__ = [
+    "REFERENCE_MAP",
     "DEFAULT_TIMEOUT_PERIODS",
     "INPUT_ROLES",
     "MessageSpec",
