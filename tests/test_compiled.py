@@ -59,6 +59,17 @@ json.dump(result.metrics, open(out + ".json", "w"))
 """
 
 
+FIELD_TYPES = """
+import json
+from lateral_can import config
+from lateral_can.chain import SACS, TTCS
+sections = {**config._SHELL_SECTIONS, **config._CHAIN_SECTIONS, **config._SAFETY_SECTIONS,
+            **{"ttc." + n: p for n, (_, p) in TTCS.items()}, **{"sac." + n: p for n, (_, p) in SACS.items()}}
+print(json.dumps({f"{name}.{key}": repr(hint) for name, cls in sections.items()
+                  for key, hint in config._fields(cls).items()}))
+"""
+
+
 def _chain(config, ttc: str, sac: str) -> ChainParams:
     return replace(config.chain, ttc=ttc, sac=sac, ttc_params=None, sac_params=None) if ttc else config.chain
 
@@ -73,6 +84,19 @@ def test_the_compiled_build_is_in_use():
     assert source == [], ("imported from source: the install fell back to plain Python (no C compiler?) or is "
                           "older than setup.py's list; pip install -e . again, or test the source with LATERAL_CAN_PURE=1")
     assert not _is_extension("lateral_can.safety.torque_gate")      # the safety layer runs as its source
+
+
+def test_the_configuration_sees_the_sources_field_types():
+    """mypyc erases a compiled dataclass' generic annotations (tuple[float, float], Optional[float]);
+    config._fields restores them from the defaults: every field of every section, as from source."""
+    if PURE:
+        pytest.skip("LATERAL_CAN_PURE: no compiled build to compare")
+    def types(env):
+        proc = subprocess.run([sys.executable, "-c", FIELD_TYPES], env=env, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return json.loads(proc.stdout)
+    compiled, source = types(dict(os.environ)), types({**os.environ, "LATERAL_CAN_PURE": "1"})
+    assert len(source) > 150 and compiled == source
 
 
 @pytest.mark.parametrize("name, ttc, sac", [
