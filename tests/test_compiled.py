@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lateral_can.chain import ChainParams
+from lateral_can import config
+from lateral_can.chain import SACS, TTCS
 from lateral_can.scenarios import load, service_config
 from lateral_can.sim import SimConfig, run
 from same import same
@@ -41,37 +42,44 @@ def _is_extension(module: str) -> bool:
     return importlib.import_module(module).__file__.endswith(tuple(EXTENSION_SUFFIXES))
 
 
-RUN = """
+def run_case(name: str, ttc: str, sac: str):
+    """sim.run of a scenario with its settings; `ttc`, `sac` ("" : the scenario's) another pair."""
+    spec = load(name)
+    service = service_config(spec)
+    chain = replace(service.chain, ttc=ttc, sac=sac, ttc_params=None, sac_params=None) if ttc else service.chain
+    return run(spec, SimConfig(chain=chain, safety=service.safety))
+
+
+def field_types() -> dict[str, str]:
+    """Every configuration section's field types, as the configuration sees them."""
+    sections = {**config._SHELL_SECTIONS, **config._CHAIN_SECTIONS, **config._SAFETY_SECTIONS,
+                **{"ttc." + n: p for n, (_, p) in TTCS.items()}, **{"sac." + n: p for n, (_, p) in SACS.items()}}
+    return {f"{name}.{key}": repr(hint) for name, cls in sections.items() for key, hint in config._fields(cls).items()}
+
+
+# The same functions from source: this file imported in a subprocess under LATERAL_CAN_PURE=1.
+FROM_SOURCE = f"""
 import json, sys
-from dataclasses import replace
+sys.path.insert(0, {str(Path(__file__).parent)!r})
 import numpy as np
 import lateral_can.chain
-from lateral_can.scenarios import load, service_config
-from lateral_can.sim import SimConfig, run
+from test_compiled import field_types, run_case
 assert lateral_can.chain.__file__.endswith(".py"), lateral_can.chain.__file__
-name, ttc, sac, out = sys.argv[1:]
-spec = load(name)
-config = service_config(spec)
-chain = replace(config.chain, ttc=ttc, sac=sac, ttc_params=None, sac_params=None) if ttc else config.chain
-result = run(spec, SimConfig(chain=chain, safety=config.safety))
-np.savez(out, **result.trace)
-json.dump(result.metrics, open(out + ".json", "w"))
+if sys.argv[1] == "field_types":
+    print(json.dumps(field_types()))
+else:
+    name, ttc, sac, out = sys.argv[1:]
+    result = run_case(name, ttc, sac)
+    np.savez(out, **result.trace)
+    json.dump(result.metrics, open(out + ".json", "w"))
 """
 
 
-FIELD_TYPES = """
-import json
-from lateral_can import config
-from lateral_can.chain import SACS, TTCS
-sections = {**config._SHELL_SECTIONS, **config._CHAIN_SECTIONS, **config._SAFETY_SECTIONS,
-            **{"ttc." + n: p for n, (_, p) in TTCS.items()}, **{"sac." + n: p for n, (_, p) in SACS.items()}}
-print(json.dumps({f"{name}.{key}": repr(hint) for name, cls in sections.items()
-                  for key, hint in config._fields(cls).items()}))
-"""
-
-
-def _chain(config, ttc: str, sac: str) -> ChainParams:
-    return replace(config.chain, ttc=ttc, sac=sac, ttc_params=None, sac_params=None) if ttc else config.chain
+def from_source(*args: str) -> str:
+    proc = subprocess.run([sys.executable, "-c", FROM_SOURCE, *args], env={**os.environ, "LATERAL_CAN_PURE": "1"},
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
 
 
 def test_the_compiled_build_is_in_use():
@@ -91,11 +99,7 @@ def test_the_configuration_sees_the_sources_field_types():
     config._fields restores them from the defaults: every field of every section, as from source."""
     if PURE:
         pytest.skip("LATERAL_CAN_PURE: no compiled build to compare")
-    def types(env):
-        proc = subprocess.run([sys.executable, "-c", FIELD_TYPES], env=env, capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        return json.loads(proc.stdout)
-    compiled, source = types(dict(os.environ)), types({**os.environ, "LATERAL_CAN_PURE": "1"})
+    compiled, source = field_types(), json.loads(from_source("field_types"))
     assert len(source) > 150 and compiled == source
 
 
@@ -111,13 +115,8 @@ def test_compiled_and_source_agree_to_the_bit(tmp_path, name, ttc, sac):
     if PURE:
         pytest.skip("LATERAL_CAN_PURE: no compiled build to compare")
     out = str(tmp_path / "source")
-    env = {**os.environ, "LATERAL_CAN_PURE": "1"}
-    proc = subprocess.run([sys.executable, "-c", RUN, name, ttc, sac, out], env=env, capture_output=True,
-                          text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    spec = load(name)
-    config = service_config(spec)
-    ours = run(spec, SimConfig(chain=_chain(config, ttc, sac), safety=config.safety))
+    from_source(name, ttc, sac, out)
+    ours = run_case(name, ttc, sac)
     theirs = np.load(out + ".npz")
     assert sorted(theirs.files) == sorted(ours.trace)
     differ = [k for k in ours.trace if not np.array_equal(ours.trace[k], theirs[k], equal_nan=True)]
