@@ -4,11 +4,16 @@ file and line, the filters, and python-can's formats written and read back."""
 from __future__ import annotations
 
 import gzip
+import re
 from pathlib import Path
+from unittest import mock
 
 import can
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from lateral_can.can import logs
 from lateral_can.can.logs import Frame, Log, LogError, formats
 
 REPO = Path(__file__).resolve().parents[1]
@@ -184,3 +189,85 @@ def test_ford_logs_read_as_python_can_reads_them():
         assert all((f.timestamp, f.arbitration_id, f.is_extended_id, f.dlc, f.data, f.channel) ==
                    (m.timestamp, m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data), m.channel)
                    for f, m in zip(ours, theirs)), path.name
+
+
+# ---- the fast path (numpy over a block) against the line parser
+
+_HEXDIGITS = "0123456789abcdefABCDEF"
+
+
+@st.composite
+def _line(draw) -> str:
+    """Mostly candump -L's own lines; now and then every other form and every error."""
+    hexstr = lambda n: "".join(draw(st.sampled_from(_HEXDIGITS)) for _ in range(n))  # noqa: E731
+    seconds = draw(st.one_of(st.integers(0, 10 ** 11), st.sampled_from([1436227502, 9007199254, 9007199255, 12345678901])))
+    ts = draw(st.sampled_from([f"{seconds}.{draw(st.integers(0, 999999)):06d}"] * 6 + [
+        f"{seconds}", f"{seconds}.5", f"{seconds}e-3", "1.0x", "", f"0{seconds}.000001", f"-{seconds}.000000"]))
+    chan = draw(st.sampled_from(["can0", "can0", "vcan1", "can", "can00", "c"]))
+    value = draw(st.integers(0, 0x7FF)) if draw(st.booleans()) else draw(st.integers(0, 0x1FFFFFFF))
+    ident = draw(st.sampled_from([f"{value % 0x800:03X}", f"{value:08X}", f"{value:08x}", f"{value % 0x800:03x}",
+                                  f"2{value % 0x10000000:07X}", f"{value % 0x1000:03X}", f"4{value % 0x10000000:07X}",
+                                  "12", "12G", f"{value % 0x10000:04X}"]))
+    size = draw(st.integers(0, 8))
+    data = draw(st.sampled_from([hexstr(2 * size)] * 6 + [hexstr(2 * size + 1), hexstr(18), "R", "R3",
+                                 hexstr(16) + "_C", ".".join(hexstr(2) for _ in range(size)), "#1" + hexstr(24),
+                                 "0G"]))
+    line = f"({ts}) {chan} {ident}#{data}"
+    return draw(st.sampled_from([line] * 20 + ["", f"{line} T", line.replace(" ", "\t", 1), f"{line}\r",
+                                              f"  {line}", f"{line} X"]))
+
+
+def _outcome(path: Path, **kw) -> tuple:
+    log = Log(path, **kw)
+    try:
+        got = [tuple(f) for f in log]
+    except LogError as exc:
+        return ("error", str(exc))
+    assert all(type(f[0]) is float and type(f[5]) is bytes for f in got)
+    return got, log.frames, log.per_channel, repr(log.first), repr(log.last)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(lines=st.lists(st.one_of(_line(), st.just("(1.000000) can0 123#00")), min_size=1, max_size=40),
+       plain=st.booleans(), chunk=st.sampled_from([1 << 20, 64, 7]), data=st.data())
+def test_the_fast_path_reads_what_the_line_parser_reads(tmp_path_factory, lines, plain, chunk, data):
+    """Any log, filtered or not, read in blocks of any size: the same frames, counts and
+    first/last time (or the same error, naming the same line) as line by line."""
+    if plain:                      # the form the fast path takes: keep only candump -L's own lines
+        lines = [x for x in lines if re.fullmatch(r"\(\d+\.\d{6}\) \w+ [0-9A-Fa-f]{3,8}#([0-9A-Fa-f]{2})*", x)] or \
+            ["(1.000000) can0 123#00"]
+    idents = {int(m, 16) & 0x1FFFFFFF for x in lines for m in re.findall(r" ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#", x)}
+    ids = data.draw(st.one_of(st.none(), st.sets(st.sampled_from(sorted(idents | {0x999})))))
+    channels = data.draw(st.one_of(st.none(), st.sets(st.sampled_from(["can0", "vcan1", "can", "c", "can1"]),
+                                                     min_size=1)))
+    path = tmp_path_factory.mktemp("fast") / "x.log"
+    path.write_text("\n".join(lines) + data.draw(st.sampled_from(["\n", ""])))
+    with mock.patch.object(logs, "_CHUNK", chunk):
+        fast = _outcome(path, ids=ids, channels=channels)
+        with mock.patch.object(Log, "_fast", lambda self, block, base: None):
+            slow = _outcome(path, ids=ids, channels=channels)
+    assert fast == slow
+
+
+def test_the_fast_path_takes_candump_logs_and_leaves_the_rest(tmp_path):
+    """A plain candump -L log (every ID, several channels) goes through the numpy path; a block
+    with a blank line, FD or CR-LF goes line by line, with the same frames."""
+    plain = "(1436227502.207219) can0 0B4#0000000061016684\n(1436227502.207300) vcan1 18DAF110#0210C0\n" \
+            "(1436227502.207400) can0 20000040#0000000000000000\n(1436227502.208000) can0 7FF#\n"
+    calls = []
+    real = Log._fast
+
+    def spy(self, block, base):
+        out = real(self, block, base)
+        calls.append(out is not None)
+        return out
+    with mock.patch.object(Log, "_fast", spy):
+        for text, taken in [(plain, True), (plain + "\n", False), (plain.replace("\n", "\r\n"), False),
+                            (plain + "(1.0) can1 123##1AA\n", False)]:
+            calls.clear()
+            got = frames(write(tmp_path, text), ids={0xB4, 0x18DAF110, 0x7FF})
+            assert calls == [taken]
+            assert [(f.arbitration_id, f.is_extended_id, f.is_error_frame, f.dlc, f.channel) for f in got][:4] == [
+                (0xB4, False, False, 8, "can0"), (0x18DAF110, True, False, 3, "vcan1"),
+                (0x40, True, True, 8, "can0"), (0x7FF, False, False, 0, "can0")]
+            assert got[0].timestamp == 1436227502.207219 and got[0].data == bytes.fromhex("0000000061016684")

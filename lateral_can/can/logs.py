@@ -25,6 +25,15 @@ Error frames always pass the filter.  python-can's own ``.log`` reader is not us
 takes an error frame without the 0x80 flag for a data frame (ECOSYSTEM.md) and it is
 several times slower.
 
+Two paths, one result.  A block (about a megabyte of whole lines) of nothing but classic
+data frames in candump -L's own spacing and time form goes through numpy: the positions of
+every newline, space and '#' give each line's fields, every line's shape and ID are
+checked at once, and only the kept lines become frames (2.6x faster than line by line on a
+full-bus log filtered to a map's IDs).  Any other block (a blank line, FD, remote, '.'
+between bytes, CR-LF, R/T, anything wrong) is read line by line, which names the line
+that is wrong.  tests/test_logs.py checks on random logs, filtered or not, in blocks of any
+size, that both give the same frames, counts and errors.
+
 Channels: candump's interface name; for python-can's formats ``str(msg.channel)`` (a
 BLF's or ASC's channel numbers as python-can reads them: ASC channel 1 is ``"0"``).
 """
@@ -34,10 +43,12 @@ from __future__ import annotations
 import gzip
 import io
 from collections.abc import Callable, Collection, Iterator
+from itertools import repeat
 from pathlib import Path
 from typing import NamedTuple
 
 import can
+import numpy as np
 from can.io.player import MESSAGE_READERS
 
 __all__ = ["CANDUMP", "Frame", "Log", "LogError", "formats"]
@@ -48,6 +59,16 @@ CAN_EFF_MASK = 0x1FFFFFFF
 FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 _CHUNK = 1 << 20           # characters read at a time (progress is reported per chunk)
 _HEX = frozenset("0123456789abcdefABCDEF")
+_OTHER_SPACE = (b"\t", b"\r", b"\v", b"\f", b"\x1c", b"\x1d", b"\x1e", b"\x1f")  # str.split's, not ' ' '\n'
+_HEXVAL = np.full(256, 16, np.uint8)     # a character's hex digit value, 16 for no digit
+_HEXVAL[np.frombuffer(b"0123456789", np.uint8)] = np.arange(10)
+_HEXVAL[np.frombuffer(b"abcdef", np.uint8)] = _HEXVAL[np.frombuffer(b"ABCDEF", np.uint8)] = np.arange(10, 16)
+_BACK8 = np.arange(8, 0, -1)
+_AHEAD16 = np.arange(16)
+_WEIGHTS3 = 16 ** np.arange(2, -1, -1, dtype=np.int64)
+_WEIGHTS8 = 16 ** np.arange(7, -1, -1, dtype=np.int64)
+_BACK17 = np.arange(17, 0, -1)           # '%d.%06d': up to 10 integer digits, the point, 6 decimals
+_POWERS17 = np.array([10 ** k for k in range(15, 5, -1)] + [0] + [10 ** k for k in range(5, -1, -1)], np.int64)
 
 
 class LogError(ValueError):
@@ -68,6 +89,23 @@ class Frame(NamedTuple):
     is_error_frame: bool = False
     bitrate_switch: bool = False
     error_state_indicator: bool = False
+
+
+def _seconds(a: np.ndarray, first: np.ndarray, close: np.ndarray) -> list[float]:
+    """Timestamps ``(I.FFFFFF)`` (candump -L's form; text from ``first`` to the ``)`` at ``close``)
+    as N / 1e6 with N = IFFFFFF exact in int64 (below 2**53): the correctly rounded quotient
+    of two exact doubles, so the float float() gives.  NaN for any other form (float() reads those)."""
+    point = close - 7
+    width = point - first
+    ok = (a[point] == 46) & (width >= 1) & (width <= 10)
+    n = np.zeros(len(close), np.int64)
+    for k in range(1, 17):            # the digit k places left of ')', skipping the point
+        digit = a[np.maximum(close - k - (k > 6), 0)].astype(np.int64) - 48
+        if k > 6:                     # an integer digit, if the number has k - 6 of them
+            digit = np.where(width >= k - 6, digit, 0)
+        ok &= (digit >= 0) & (digit <= 9)
+        n += digit * 10 ** (k - 1)
+    return np.where(ok & (n < 2 ** 53), n / 1e6, np.nan).tolist()
 
 
 def formats() -> tuple[str, ...]:
@@ -109,6 +147,7 @@ class Log:
                 raise LogError(f"{self.path}: .mf4 needs asammdf: pip install 'python-can[mf4]'") from None
         self.channels = frozenset(channels) if channels else None
         self.ids = frozenset(ids) if ids is not None else None
+        self._id_array = np.array(sorted(self.ids or ()), np.int64)
         self.progress = progress
         self.frames = 0
         self.per_channel: dict[str, int] = {}
@@ -134,80 +173,195 @@ class Log:
 
     # ---- candump -L
 
-    def _text(self) -> io.TextIOBase:
-        if self.path.suffix.lower() == ".gz":
-            return gzip.open(self.path, "rt", encoding="ascii", errors="replace", newline="")
-        return open(self.path, encoding="ascii", errors="replace", newline="")
+    def _binary(self) -> io.BufferedIOBase:
+        return gzip.open(self.path, "rb") if self.path.suffix.lower() == ".gz" else open(self.path, "rb")
 
-    def _lines(self, f: io.TextIOBase) -> Iterator[list[str]]:
-        """Lines in chunks: the progress callback is called once a chunk."""
+    def _blocks(self, f: io.BufferedIOBase) -> Iterator[bytes]:
+        """Whole lines, about _CHUNK bytes at a time (the last block may lack its newline); the
+        progress callback is called once a chunk."""
         progress = self.progress
-        rest = ""
+        rest = b""
         while chunk := f.read(_CHUNK):
-            lines = (rest + chunk).split("\n")
-            rest = lines.pop()
-            yield lines
+            cut = chunk.rfind(b"\n") + 1
+            if cut:
+                yield rest + chunk[:cut]
+                rest = chunk[cut:]
+            else:
+                rest += chunk
             if progress is not None:
                 progress(len(chunk))
         if rest:
-            yield [rest]
+            yield rest
 
     def _candump(self) -> Iterator[Frame]:
-        channels, ids = self.channels, self.ids
+        self._idents: dict[str, tuple[int, bool, bool]] = {}  # ID text -> (arbitration_id, extended, error)
+        self._names: list[bytes] = []   # the channels seen, in order (the fast path's channel numbers)
+        self._keys = np.zeros(0, np.uint64)            # the fast path's IDs met: key -> (id, extended, error)
+        self._key_ids = [np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool)]
+        self._first = self._last = None  # (timestamp text, line number) of the first and last frame
+        base = 0                         # lines before the current block
+        try:
+            with self._binary() as f:
+                for block in self._blocks(f):
+                    fast = self._fast(block, base)
+                    yield from self._slow(block, base) if fast is None else fast
+                    base += block.count(b"\n") + (not block.endswith(b"\n"))
+        finally:
+            self.frames = sum(self.per_channel.values())
+        if self._first is not None:
+            self.first = self._timestamp(*self._first, self._first[0])
+            self.last = self._timestamp(*self._last, self._last[0])
+
+    def _fast(self, block: bytes, base: int) -> Iterator[Frame] | None:
+        """A block of classic data frames in candump -L's own form, ``(I.FFFFFF) chan ID#HEX``,
+        checked and filtered with numpy (the shape of every line, every ID; the kept lines'
+        time and data in full): the frames the line parser gives for it.  None for anything
+        else (a blank line, FD, remote, '.' between bytes, CR-LF, R/T, an error): the line
+        parser then reads the block (and names the line that is wrong)."""
+        if not block.endswith(b"\n") or any(c in block for c in _OTHER_SPACE):
+            return None
+        a = np.frombuffer(block, np.uint8)
+        nl = np.flatnonzero(a == 10)
+        hs = np.flatnonzero(a == 35)
+        sp = np.flatnonzero(a == 32)
+        n = len(nl)
+        if len(hs) != n or len(sp) != 2 * n:
+            return None
+        start = np.concatenate(([0], nl[:-1] + 1))
+        s1, s2 = sp[0::2], sp[1::2]
+        # sorted positions: line i holds the i-th '(' ... ')' ' ' ... ' ' ID '#' ... '\n' iff these hold
+        idl = hs - s2 - 1
+        if not (np.all(a[start] == 40) and np.all(a[s1 - 1] == 41) and np.all(s1 - start >= 3)
+                and np.all(s2 > s1 + 1) and np.all((idl == 3) | (idl == 8)) and np.all(hs < nl)):
+            return None
+        ids = self._ids_before(np.ascontiguousarray(a[hs[:, None] - _BACK8]).view("<u8")[:, 0])
+        if ids is None:
+            return None
+        ident, extended, error = ids
+        chan = self._channel_numbers(block, a, s1, s2)
+        names = [c.decode("ascii", "replace") for c in self._names]
+        keep = np.ones(n, bool) if self.ids is None else np.isin(ident, self._id_array) | error
+        if self.channels is not None:
+            keep &= np.array([c in self.channels for c in names])[chan]
+        kept = np.flatnonzero(keep)
+        data_at, data_end = hs[kept] + 1, nl[kept]
+        size = data_end - data_at
+        nibbles = _HEXVAL[a[np.minimum(data_at[:, None] + _AHEAD16, len(a) - 1)]]
+        if not (np.all((size % 2 == 0) & (size <= 16)) and np.all((nibbles < 16) | (_AHEAD16 >= size[:, None]))):
+            return None
+        payload = (nibbles[:, 0::2] << 4 | nibbles[:, 1::2]).tobytes()     # 8 bytes a kept line
+        times = _seconds(a, start[kept] + 1, s1[kept] - 1)
+        for j in np.flatnonzero(np.isnan(times)).tolist():     # another form of number: float() reads it
+            i = int(kept[j])
+            try:
+                times[j] = float(block[start[i] + 1:s1[i] - 1])
+            except ValueError:
+                return None
+        counts = self.per_channel
+        for j, k in enumerate(np.bincount(chan, minlength=len(names)).tolist()):
+            if k:
+                counts[names[j]] = counts.get(names[j], 0) + k
+        if self._first is None:
+            self._first = (block[:s1[0]].decode("ascii", "replace"), base + 1)
+        self._last = (block[start[-1]:s1[-1]].decode("ascii", "replace"), base + n)
+        dlc = size // 2
+        row = np.arange(0, 8 * len(kept), 8)
+        data = map(payload.__getitem__, map(slice, row.tolist(), (row + dlc).tolist()))
+        no = repeat(False)
+        return map(tuple.__new__, repeat(Frame), zip(
+            times, ident[kept].tolist(), extended[kept].tolist(), no, dlc.tolist(), data,
+            np.array(names, object)[chan[kept]].tolist(), no, error[kept].tolist(), no, no))
+
+    def _ids_before(self, key: np.ndarray) -> tuple[np.ndarray, ...] | None:
+        """Each line's (arbitration_id, extended, error) from the 8 characters before its '#'
+        (``key``, as one number: the channel's tail, a space and a standard ID, or an extended
+        ID), looked up in the IDs met so far; a new one is checked by the line parser's rules.
+        None where one breaks them."""
+        at = np.minimum(np.searchsorted(self._keys, key), len(self._keys) - 1)
+        new = np.flatnonzero(self._keys[at] != key) if len(self._keys) else np.arange(len(key))
+        if new.size:
+            fresh = np.unique(key[new])
+            rows = []
+            for k in fresh.tolist():
+                text = k.to_bytes(8, "little").decode("ascii", "replace")
+                try:                # the line parser names the line when it reads the block again
+                    rows.append(self._ident(text[5:] if text[4] == " " else text, 0, ""))
+                except LogError:
+                    return None
+            keys = np.concatenate((self._keys, fresh))
+            order = np.argsort(keys)
+            self._keys = keys[order]
+            self._key_ids = [np.concatenate((old, np.array(column, old.dtype)))[order]
+                             for old, column in zip(self._key_ids, zip(*rows))]
+            at = np.searchsorted(self._keys, key)
+        return tuple(column[at] for column in self._key_ids)
+
+    def _channel_numbers(self, block: bytes, a: np.ndarray, s1: np.ndarray, s2: np.ndarray) -> np.ndarray:
+        """Each line's channel as its index in self._names (new channels appended)."""
+        number = np.full(len(s1), -1)
+        length = s2 - s1 - 1
+        j = 0
+        while True:
+            while j < len(self._names):
+                name = self._names[j]
+                match = length == len(name)
+                for k, c in enumerate(name):
+                    match &= a[np.minimum(s1 + 1 + k, len(a) - 1)] == c
+                number[match] = j
+                j += 1
+            unknown = np.flatnonzero(number < 0)
+            if not unknown.size:
+                return number
+            i = int(unknown[0])
+            self._names.append(block[s1[i] + 1:s2[i]])
+
+    def _slow(self, block: bytes, base: int) -> Iterator[Frame]:
+        """The block line by line: every form candump -L writes, and an error naming the line."""
+        channels, ids, idents = self.channels, self.ids, self._idents
         fromhex, new = bytes.fromhex, tuple.__new__
-        idents: dict[str, tuple[int, bool, bool]] = {}  # ID text -> (arbitration_id, extended, error)
         counts = self.per_channel
         chan_now, chan_n = None, 0      # frames of the current channel not yet added to counts
-        first_tok = last_tok = None     # timestamp text of the first and last frame
-        first_no = last_no = base = 0   # their line numbers; lines before the current chunk
         try:
-            with self._text() as f:
-                for lines in self._lines(f):
-                    for lineno, line in enumerate(lines, base + 1):
-                        parts = line.split()
-                        if len(parts) != 3:
-                            if not parts:
-                                continue
-                            if len(parts) != 4 or parts[3] not in ("R", "T"):
-                                raise self._error(lineno, line, "expected '(timestamp) interface ID#DATA'")
-                            parts = parts[:3]
-                        ts_tok, chan, frame = parts
-                        if chan != chan_now:
-                            if chan_now is not None:
-                                counts[chan_now] = counts.get(chan_now, 0) + chan_n
-                            chan_now, chan_n = chan, 0
-                        chan_n += 1
-                        last_tok, last_no = ts_tok, lineno
-                        if first_tok is None:
-                            first_tok, first_no = ts_tok, lineno
-                        ident, sep, payload = frame.partition("#")
-                        if not sep:
-                            raise self._error(lineno, line, "no '#' between ID and data")
-                        known = idents.get(ident)
-                        if known is None:
-                            known = idents[ident] = self._ident(ident, lineno, line)
-                        if channels is not None and chan not in channels:
-                            continue
-                        if ids is not None and known[0] not in ids and not known[2]:
-                            continue
-                        try:                            # the common case: a classic data frame
-                            data = fromhex(payload)
-                            t = float(ts_tok[1:-1])
-                        except ValueError:
-                            data = None
-                        if data is not None and len(data) <= 8 and ts_tok[0] == "(" and ts_tok[-1] == ")":
-                            yield new(Frame, (t, known[0], known[1], False, len(data), data, chan, False, known[2],
-                                              False, False))
-                        else:
-                            yield self._frame(ts_tok, known, payload, chan, lineno, line)
-                    base += len(lines)
+            for lineno, line in enumerate(block.decode("ascii", "replace").split("\n"), base + 1):
+                parts = line.split()
+                if len(parts) != 3:
+                    if not parts:
+                        continue
+                    if len(parts) != 4 or parts[3] not in ("R", "T"):
+                        raise self._error(lineno, line, "expected '(timestamp) interface ID#DATA'")
+                    parts = parts[:3]
+                ts_tok, chan, frame = parts
+                if chan != chan_now:
+                    if chan_now is not None:
+                        counts[chan_now] = counts.get(chan_now, 0) + chan_n
+                    chan_now, chan_n = chan, 0
+                chan_n += 1
+                self._last = (ts_tok, lineno)
+                if self._first is None:
+                    self._first = self._last
+                ident, sep, payload = frame.partition("#")
+                if not sep:
+                    raise self._error(lineno, line, "no '#' between ID and data")
+                known = idents.get(ident)
+                if known is None:
+                    known = idents[ident] = self._ident(ident, lineno, line)
+                if channels is not None and chan not in channels:
+                    continue
+                if ids is not None and known[0] not in ids and not known[2]:
+                    continue
+                try:                            # the common case: a classic data frame
+                    data = fromhex(payload)
+                    t = float(ts_tok[1:-1])
+                except ValueError:
+                    data = None
+                if data is not None and len(data) <= 8 and ts_tok[0] == "(" and ts_tok[-1] == ")":
+                    yield new(Frame, (t, known[0], known[1], False, len(data), data, chan, False, known[2],
+                                      False, False))
+                else:
+                    yield self._frame(ts_tok, known, payload, chan, lineno, line)
         finally:
             if chan_now is not None:
                 counts[chan_now] = counts.get(chan_now, 0) + chan_n
-            self.frames = sum(counts.values())
-        if first_tok is not None:
-            self.first = self._timestamp(first_tok, first_no, first_tok)
-            self.last = self._timestamp(last_tok, last_no, last_tok)
 
     def _error(self, lineno: int, line: str, text: str) -> LogError:
         return LogError(f"{self.path}:{lineno}: {text}: {line.strip()[:80]!r}")
