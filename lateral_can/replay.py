@@ -166,9 +166,8 @@ class Replay:
         self.ids = codec.ids | ({self.recorded.frame_id} if self.recorded is not None else set())
         self.roles = codec.store.names
         self._columns = ("t", *self.roles, *_ESTIMATES, *_SAFETY, *(_SHADOW if self.shadow else ()))
-        self._row = struct.Struct(f"{len(self._columns)}d")
+        self._row = struct.Struct(f"{len(self._columns) + len(self.roles)}d")  # the roles' times too
         self._packed = bytearray()
-        self._n = 0                  # ticks recorded
         self._command = float(self.engage or 0)  # the switch played in shadow mode: off at the first tick
         self._steer = store.index.get("steer_angle", -1)
         self.ticks = 0
@@ -246,29 +245,35 @@ class Replay:
             dst.values[i], dst.times[i] = dst.values[self._steer], dst.times[self._steer]
 
     def _record(self, t: float, r: TickResult) -> None:
+        """One packed row: the tick's time, the store as it is (values and receive times: trace()
+        makes the stale ones NaN), the estimates, flags and (shadow) the command side."""
         src = self.codec.store
-        roles = [v if t - ti <= to else _NAN for v, ti, to in zip(src.values, src.times, src.timeouts)]
         out, s, ekf = r.out, r.safety, r.out.ekf
         v = ekf.v
         curvature = ekf.yaw_rate / v if ekf.valid and v >= MIN_CURVATURE_SPEED else _NAN
         # the supervisor's own verdict of this tick (Supervisor.before stored it in its monitor)
         verdict = self.controller.supervisor.plausibility.verdict
-        row = [self._n * self.params.dt, *roles,
-               out.beta, out.bank_angle, ekf.yaw_rate, v, curvature, out.disturbance,
-               float(r.inp.estimation_ready), float(ekf.valid), float(s.state), float(s.faults), float(s.limits),
-               float(verdict.mask)]
         if self.shadow:
             rec = self.recorded.at(t) if self.recorded is not None else (_NAN, _NAN)
-            row += [self._command if self.engage is not None else float(r.inp.requested), float(out.mode),
-                    s.request, s.torque, float(s.active), out.theta_des, out.delta_des, out.kappa_est, *rec]
-        self._packed += self._row.pack(*row)
-        self._n += 1
+            self._packed += self._row.pack(
+                t, *src.values, *src.times, out.beta, out.bank_angle, ekf.yaw_rate, v, curvature, out.disturbance,
+                r.inp.estimation_ready, ekf.valid, s.state, s.faults, s.limits, verdict.mask,
+                self._command if self.engage is not None else r.inp.requested, out.mode,
+                s.request, s.torque, s.active, out.theta_des, out.delta_des, out.kappa_est, *rec)
+        else:
+            self._packed += self._row.pack(
+                t, *src.values, *src.times, out.beta, out.bank_angle, ekf.yaw_rate, v, curvature, out.disturbance,
+                r.inp.estimation_ready, ekf.valid, s.state, s.faults, s.limits, verdict.mask)
 
     # ---- results
 
     def trace(self) -> dict[str, np.ndarray]:
-        data = np.frombuffer(bytes(self._packed), dtype=float).reshape(-1, len(self._columns))
-        return {name: data[:, j].copy() for j, name in enumerate(self._columns)}
+        m = len(self.roles)
+        data = np.frombuffer(bytes(self._packed), dtype=float).reshape(-1, len(self._columns) + m)
+        t, values, times = data[:, 0], data[:, 1:1 + m], data[:, 1 + m:1 + 2 * m]
+        fresh = t[:, None] - times <= np.array(self.codec.store.timeouts)
+        columns = [np.arange(len(t)) * self.params.dt, *np.where(fresh, values, _NAN).T, *data[:, 1 + 2 * m:].T]
+        return {name: np.array(column) for name, column in zip(self._columns, columns)}
 
     def summary(self, trace: dict[str, np.ndarray]) -> dict[str, Any]:
         codec, smap = self.codec, self.map

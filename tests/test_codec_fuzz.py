@@ -388,6 +388,8 @@ class Fuzzer:
             msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.dlc, msg.data = fid, ext, fd, dlc, data
         result = self.codec.decode(msg, t)
         self.oracle.check(msg, t, result)
+        codec = self.codec                # the messages' fault, kept as a count, against each message's own
+        assert codec.faulted_messages() == tuple(m for m in codec.map.input_messages if codec.faulted(m)), msg
         if k in MUTATIONS:
             e = expected[fid]
             visible = {FLIP: e.check is not None, CK_OFF: e.check is not None, REPEAT: seen, SKIP: seen,

@@ -475,6 +475,7 @@ class Codec:
         self._rx: dict[int, _Rx] = {}
         self._rx_by_name: dict[str, _Rx] = {}
         self._raw_rx: dict[int, _Rx] = {}
+        self._faulted = 0                # input messages with bad_limit or more bad frames in a row
         for mname in signal_map.input_messages:
             self._add_rx(db.get_message_by_name(mname))
         self._tx: dict[str, _Tx] = {}
@@ -590,18 +591,23 @@ class Codec:
             if reason is DUPLICATE:
                 rx.rejected[DUPLICATE] += 1
                 return rx.results[DUPLICATE]
-            return self._reject(rx, reason)
+            return self._bad_frame(rx, reason)
         store = self.store
         bad = rx.decode_roles(msg.data, store.values, store.times, t, rx.reject)
-        if bad is None:
-            rx.accepted += 1
-            rx.consecutive_bad = 0
-            return rx.clean
         if bad is MULTIPLEXER:
-            return self._reject(rx, bad)
-        rx.accepted += 1                 # a well-formed frame with a value out of range: its role goes stale
-        rx.consecutive_bad = 0
-        return rx.results[bad]
+            return self._bad_frame(rx, bad)
+        rx.accepted += 1                 # (a value out of range: a well-formed frame; its role goes stale)
+        if rx.consecutive_bad:
+            if rx.consecutive_bad >= self.bad_limit:
+                self._faulted -= 1
+            rx.consecutive_bad = 0
+        return rx.clean if bad is None else rx.results[bad]
+
+    def _bad_frame(self, rx: _Rx, reason: str) -> DecodeResult:
+        """A mapped message's bad frame: the ``bad_limit``-th in a row faults the message."""
+        if rx.consecutive_bad + 1 == self.bad_limit:
+            self._faulted += 1
+        return self._reject(rx, reason)
 
     @staticmethod
     def _reject(rx: _Rx, reason: str) -> DecodeResult:
@@ -730,6 +736,8 @@ class Codec:
         return sum(n for rx in self._rx.values() for reason, n in rx.rejected.items() if reason is not DUPLICATE)
 
     def faulted_messages(self) -> tuple[str, ...]:
+        if not self._faulted:            # every tick: the common answer without a look at each message
+            return ()
         return tuple(rx.name for rx in self._rx.values() if rx.consecutive_bad >= self.bad_limit)
 
     def reset(self) -> None:
@@ -737,6 +745,7 @@ class Codec:
         self.store.reset()
         self.error_frames = 0
         self.unmapped = 0
+        self._faulted = 0
         for rx in (*self._rx.values(), *self._raw_rx.values()):
             rx.reset()
         for tx in (*self._tx.values(), *self._raw_tx.values()):
