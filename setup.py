@@ -1,9 +1,11 @@
 """Build hook: the numeric core and the plant emulator compiled with mypyc (docs/performance.md).
 
 Compiled: the blocks of the chain (models, estimation, control, chain.py), the tick's input
-reader and controller, and the emulator's plant.  Plain Python: the safety layer (it runs as
-the source its coverage and mutation tests of issue #4 measured), the shell, the CLI.  A
-compiled module computes what its source does, to the bit (tests/test_compiled.py).
+reader and controller, the supervisor and its monitors (plausibility, estimator health,
+engagement, lateral limits), the codec, replay's loop, and the emulator's plant.  Plain
+Python: the torque gate and the driver override (they run as the source their mutation
+tests measured), the shell, the CLI.  A compiled module computes what its source does, to
+the bit (tests/test_compiled.py: closed loops and real-car log replays, against the source).
 
 LATERAL_CAN_PURE=1 at install time builds plain Python only; a machine without a C compiler
 gets plain Python too, with a warning.
@@ -39,6 +41,13 @@ COMPILED = [
     "lateral_can/inputs.py",
     "lateral_can/controller.py",
     "lateral_can/profiles.py",
+    "lateral_can/can/codec.py",
+    "lateral_can/replay.py",
+    "lateral_can/safety/engagement.py",
+    "lateral_can/safety/estimator_health.py",
+    "lateral_can/safety/lateral_limits.py",
+    "lateral_can/safety/plausibility.py",
+    "lateral_can/safety/supervisor.py",
     "hil/eps.py",
     "hil/plant.py",
     "hil/road.py",

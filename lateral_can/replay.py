@@ -47,6 +47,7 @@ from .can.codec import FRAME_REASONS, VALUE_REASONS, Codec, RoleStore
 from .can.signal_map import SignalMap, SignalMapError, load_database, load_interface, load_signal_map
 from .chain import ChainParams, Mode
 from .controller import Controller, TickResult
+from .numeric import FrozenParams
 from .safety.engagement import State
 from .safety.flags import Fault
 from .safety.plausibility import ROLES as PLAUSIBILITY_ROLES
@@ -69,7 +70,7 @@ _SHADOW = ("command", "chain_mode", "request", "torque", "active", "theta_des", 
 
 
 @dataclass(frozen=True)
-class ReplayParams:
+class ReplayParams(FrozenParams):
     mode: str = ESTIMATE
     engage: str = "angle"        # shadow only: one of ENGAGE
     dt: float = 0.01             # s, the tick period (the service's controller.period)
@@ -203,7 +204,7 @@ class Replay:
                 late += 1
             else:
                 t_last = ts
-            if frame.arbitration_id == recorded_id:
+            if frame.arbitration_id == recorded_id and recorded is not None:
                 recorded.decode(frame, ts)
             else:
                 decode(frame, ts)
@@ -236,7 +237,7 @@ class Replay:
             dst.values[index["command_mode"]], dst.times[index["command_mode"]] = 0.0, t
             return
         engaged = self.controller.supervisor.engagement.state in _ENGAGED
-        self._command = float(self.engage) if self._command == 0.0 or engaged else 0.0
+        self._command = float(self.engage or 0) if self._command == 0.0 or engaged else 0.0
         i = index["command_mode"]
         log_angle = i < n and t - src.times[i] <= src.timeouts[i] and src.values[i] == float(Mode.ANGLE)
         dst.values[i], dst.times[i] = self._command, t

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lateral_can import config
+from lateral_can import config, replay
+from lateral_can.can.logs import Log
 from lateral_can.chain import SACS, TTCS
 from lateral_can.scenarios import load, service_config
 from lateral_can.sim import SimConfig, run
@@ -28,6 +29,7 @@ from same import same
 
 ROOT = Path(__file__).resolve().parent.parent
 PURE = bool(os.environ.get("LATERAL_CAN_PURE"))
+FORD = ROOT.parent / "shared" / "data" / "ford_fusion"
 
 
 def compiled_modules() -> list[str]:
@@ -50,6 +52,14 @@ def run_case(name: str, ttc: str, sac: str):
     return run(spec, SimConfig(chain=chain, safety=service.safety))
 
 
+def replay_case(log: str, mode: str) -> tuple[dict[str, np.ndarray], dict]:
+    """replay of a Ford Fusion log (the codec, the chain, the safety layer, the replay's loop)."""
+    db, smap = replay.load(ROOT / "dbc" / "ford_fusion.map.toml")
+    rp = replay.Replay(db, smap, replay.ReplayParams(mode))
+    result = rp.run(Log(FORD / log, ids=rp.ids))
+    return result.trace, result.summary
+
+
 def field_types() -> dict[str, str]:
     """Every configuration section's field types, as the configuration sees them."""
     sections = {**config._SHELL_SECTIONS, **config._CHAIN_SECTIONS, **config._SAFETY_SECTIONS,
@@ -62,11 +72,15 @@ FROM_SOURCE = f"""
 import json, sys
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 import numpy as np
-import lateral_can.chain
-from test_compiled import field_types, run_case
-assert lateral_can.chain.__file__.endswith(".py"), lateral_can.chain.__file__
+from test_compiled import _is_extension, compiled_modules, field_types, replay_case, run_case
+assert not any(_is_extension(m) for m in compiled_modules()), "the source is not in use"
 if sys.argv[1] == "field_types":
     print(json.dumps(field_types()))
+elif sys.argv[1] == "replay":
+    log, mode, out = sys.argv[2:]
+    trace, summary = replay_case(log, mode)
+    np.savez(out, **trace)
+    json.dump(summary, open(out + ".json", "w"))
 else:
     name, ttc, sac, out = sys.argv[1:]
     result = run_case(name, ttc, sac)
@@ -125,3 +139,19 @@ def test_compiled_and_source_agree_to_the_bit(tmp_path, name, ttc, sac):
     source = json.loads(Path(out + ".json").read_text())
     assert same({k: v for k, v in ours.metrics.items() if k not in timed}, {k: v for k, v in source.items() if k not in timed})
     assert len(source) == len(ours.metrics) > len(timed) + 10
+
+
+@pytest.mark.skipif(not FORD.exists(), reason="no ../shared/data/ford_fusion")
+@pytest.mark.parametrize("log, mode", [("car_60km.log", "estimate"), ("amarillo.log", "shadow")])
+def test_compiled_and_source_replay_a_log_alike(tmp_path, log, mode):
+    """The receive side too: a real car's log through the codec, the chain and the safety layer."""
+    if PURE:
+        pytest.skip("LATERAL_CAN_PURE: no compiled build to compare")
+    out = str(tmp_path / "source")
+    from_source("replay", log, mode, out)
+    trace, summary = replay_case(log, mode)
+    theirs = np.load(out + ".npz")
+    assert sorted(theirs.files) == sorted(trace) and len(trace["t"]) > 700
+    differ = [k for k in trace if not np.array_equal(trace[k], theirs[k], equal_nan=True)]
+    assert differ == [], f"{differ}: first difference at row {np.argmax(trace[differ[0]] != theirs[differ[0]])}"
+    assert same(json.loads(json.dumps(summary)), json.loads(Path(out + ".json").read_text()))

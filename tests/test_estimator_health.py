@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from hil.plant import Emulator
 from lateral_can.chain import Chain, Mode
+from lateral_can.config import load_config
 from lateral_can.estimation.ekf import EkfOutput, EkfParams
 from lateral_can.estimation.smo import SmoResult
 from lateral_can.inputs import InputReader
@@ -42,12 +43,21 @@ GOOD_SMO = smo_out()
 
 @pytest.mark.parametrize("field, value", [("nis_threshold", 0.0), ("nis_threshold", math.inf), ("max_beta_std", -1.0),
                                           ("max_bank_force_std", math.nan), ("max_disturbance", 0.0),
-                                          ("nis_window", 0), ("nis_window", 65), ("nis_window", 10.0),
-                                          ("nis_count", 0), ("nis_count", 11), ("disturbance_ticks", 0),
-                                          ("disturbance_ticks", 1.5)])
+                                          ("nis_window", 0), ("nis_window", 65), ("nis_count", 0), ("nis_count", 11),
+                                          ("disturbance_ticks", 0)])
 def test_params_reject_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"estimator_health.{field}"):
         EstimatorHealthParams(**{field: value})
+
+
+@pytest.mark.parametrize("field, value", [("nis_window", "10.0"), ("disturbance_ticks", "1.5")])
+def test_a_fraction_for_a_count_is_refused_naming_the_key(field, value):
+    """The configuration names the key; built directly, the compiled dataclass refuses the float
+    with a TypeError (mypyc checks the annotation), the source with the ValueError above."""
+    with pytest.raises(ValueError, match=f"estimator_health.{field} must be an integer"):
+        load_config(overrides=[f"estimator_health.{field}={value}"])
+    with pytest.raises((TypeError, ValueError)):
+        EstimatorHealthParams(**{field: float(value)})
 
 
 def test_default_bounds_are_above_the_ekf_start_and_the_chi_square_tail():

@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lateral_can.chain import Mode
+from lateral_can.config import load_config
 from lateral_can.controller import Controller
 from lateral_can.safety.engagement import State
 from lateral_can.safety.flags import Fault, Limit
@@ -305,11 +306,18 @@ def test_fault_ramp_reaches_zero_in_3_ticks_from_full_torque():
     assert [r.safety.torque == 0.0 for r in rs] == [False, False, True, True]
 
 
-@pytest.mark.parametrize("key, value", [("overrun_bound", 0.0), ("bus_timeout", math.nan), ("overrun_limit", 0),
-                                        ("overrun_limit", 2.5)])
+@pytest.mark.parametrize("key, value", [("overrun_bound", 0.0), ("bus_timeout", math.nan), ("overrun_limit", 0)])
 def test_supervisor_params_name_the_bad_key(key, value):
     with pytest.raises(ValueError, match=f"supervisor.{key}"):
         SupervisorParams(**{key: value})
+
+
+def test_a_fraction_for_the_overrun_count_is_refused_naming_the_key():
+    """By the configuration; built directly, by mypyc's type check (compiled) or the ValueError (source)."""
+    with pytest.raises(ValueError, match="supervisor.overrun_limit must be an integer"):
+        load_config(overrides=["supervisor.overrun_limit=2.5"])
+    with pytest.raises((TypeError, ValueError)):
+        SupervisorParams(overrun_limit=2.5)
 
 
 def test_reset_forgets_engagement_faults_and_the_last_torque():

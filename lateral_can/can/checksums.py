@@ -45,7 +45,7 @@ def _crc8_table(poly: int) -> tuple[int, ...]:
 _J1850_TABLE = _crc8_table(CRC8_J1850_POLY)
 
 
-def crc8_j1850(data: bytes, init: int = 0xFF, xorout: int = 0xFF) -> int:
+def crc8_j1850(data: bytes | bytearray, init: int = 0xFF, xorout: int = 0xFF) -> int:
     """CRC-8 SAE J1850 (poly 0x1D, not reflected) of ``data``."""
     table = _J1850_TABLE
     crc = init
@@ -54,7 +54,7 @@ def crc8_j1850(data: bytes, init: int = 0xFF, xorout: int = 0xFF) -> int:
     return crc ^ xorout
 
 
-def lateral_can_checksum(arbitration_id: int, data: bytes) -> int:
+def lateral_can_checksum(arbitration_id: int, data: bytes | bytearray) -> int:
     """Checksum of our DBC: CRC-8 J1850 over bytes 0..6, XOR the ID's low byte (byte 7)."""
     t = _J1850_TABLE  # unrolled: this runs for every frame
     crc = t[0xFF ^ data[0]]
@@ -67,7 +67,7 @@ def lateral_can_checksum(arbitration_id: int, data: bytes) -> int:
     return crc ^ 0xFF ^ (arbitration_id & 0xFF)
 
 
-def toyota_checksum(arbitration_id: int, data: bytes) -> int:
+def toyota_checksum(arbitration_id: int, data: bytes | bytearray) -> int:
     """Toyota checksum (opendbc): length + ID bytes + data bytes but the last, mod 256."""
     n = len(data)
     s = n
@@ -80,13 +80,16 @@ def toyota_checksum(arbitration_id: int, data: bytes) -> int:
     return s & 0xFF
 
 
+Checksum = Callable[[int, bytes | bytearray], int]    # (arbitration_id, the whole frame) -> the 8-bit checksum
+
+
 class ChecksumAlgorithm(NamedTuple):
     """A checksum a map can name: ``compute(arbitration_id, data) -> int`` over the whole
     frame, and where the 8-bit result sits: ``byte_index(length)`` for a frame of that
     length (``min_length``: the shortest frame the algorithm is defined for)."""
 
     name: str
-    compute: Callable[[int, bytes], int]
+    compute: Checksum
     byte_index: Callable[[int], int]
     min_length: int
     description: str

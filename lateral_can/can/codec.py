@@ -53,12 +53,13 @@ import math
 import struct
 from collections.abc import Mapping
 from types import MappingProxyType
-from typing import Callable, Iterator, NamedTuple, Sequence
+from typing import Any, Callable, Iterator, NamedTuple, Protocol, Sequence, cast
 
 import can
 from cantools.database.can import Database, Message, Signal
 
 from .checksums import REGISTRY as CHECKSUMS
+from .checksums import Checksum
 from .signal_map import OUTPUT_ROLES, MessageSpec, SignalMap, raw_range
 
 __all__ = [
@@ -99,6 +100,25 @@ class DecodeResult(NamedTuple):
     accepted: bool
     reason: str | None
     message: str | None
+
+
+class Received(Protocol):
+    """What the codec reads of a received frame: can.Message's fields (logs.Frame has them too)."""
+
+    @property
+    def arbitration_id(self) -> int: ...
+    @property
+    def is_extended_id(self) -> bool: ...
+    @property
+    def is_fd(self) -> bool: ...
+    @property
+    def is_remote_frame(self) -> bool: ...
+    @property
+    def is_error_frame(self) -> bool: ...
+    @property
+    def dlc(self) -> int: ...
+    @property
+    def data(self) -> bytes | bytearray: ...
 
 
 class Encoded(NamedTuple):
@@ -249,7 +269,7 @@ def _compile(name: str, source: str, namespace: dict) -> Callable:
 
 
 class _RxRole(NamedTuple):
-    index: int                    # in the RoleStore
+    slot: int                     # in the RoleStore
     name: str
     fields: tuple[_Field, ...]    # summed
     lo: float                     # plausible range of the sum, DBC units (with a rounding margin)
@@ -282,11 +302,11 @@ def _decoder(roles: Sequence[_RxRole], mux: _Field | None = None, pages: frozens
         if r.values is not None:
             ns[f"_T{j}"], ns[f"_D{j}"] = r.values, r.default
             block.append(f"if {r.lo!r} <= v <= {r.hi!r} and (c := _T{j}.get(round(v), _D{j})) is not None:")
-            block.append(f"    values[{r.index}] = c")
+            block.append(f"    values[{r.slot}] = c")
         else:
             block.append(f"if {r.lo!r} <= v <= {r.hi!r}:")
-            block.append(f"    values[{r.index}] = {'v' if r.k == 1 else f'v * {r.k!r}'}")
-        block += [f"    times[{r.index}] = t", "else:", f"    bad = reject({j}, v)"]
+            block.append(f"    values[{r.slot}] = {'v' if r.k == 1 else f'v * {r.k!r}'}")
+        block += [f"    times[{r.slot}] = t", "else:", f"    bad = reject({j}, v)"]
         if r.pages is not None:
             ns[f"_P{j}"] = frozenset(r.pages)
             lines.append(f"    if page == {r.pages[0]}:" if len(r.pages) == 1 else f"    if page in _P{j}:")
@@ -364,7 +384,7 @@ class _Rx:
         self.fd = msg.is_fd
         self.dlc = msg.length
         self.ck_byte = -1
-        self.ck = None
+        self.ck: Checksum | None = None
         self.cnt_byte = -1
         self.cnt_shift = 0
         self.cnt_mask = 0
@@ -373,7 +393,8 @@ class _Rx:
         mux = _field(msg.get_signal_by_name(multiplexer), msg.length) if multiplexer else None
         self.decode_roles = _decoder(roles, mux, pages)
         self.reasons = FRAME_REASONS if mux else tuple(r for r in FRAME_REASONS if r != MULTIPLEXER)
-        self.results = {r: DecodeResult(r in VALUE_REASONS, r, msg.name) for r in FRAME_REASONS + VALUE_REASONS}
+        self.results: dict[str | None, DecodeResult] = {
+            r: DecodeResult(r in VALUE_REASONS, r, msg.name) for r in FRAME_REASONS + VALUE_REASONS}
         self.clean = self.results[None] = DecodeResult(True, None, msg.name)
         self.reject = self._reject_value
         self.reset()
@@ -381,7 +402,7 @@ class _Rx:
     def reset(self) -> None:
         self.last_counter = -1
         self.last_t = -math.inf
-        self.last_data = b""
+        self.last_data: bytes | bytearray = b""
         self.accepted = 0
         self.rejected = dict.fromkeys(self.reasons, 0)
         self.value_rejects: dict[str, int] = {}
@@ -402,7 +423,7 @@ class _Tx:
 
     def __init__(self, msg: Message, counter: str | None, checksum: str | None, algorithm: str | None,
                  params: Sequence[str], fields: Sequence[_TxField], constants: Mapping[str, float],
-                 defaults: Mapping[str, float]) -> None:
+                 defaults: dict[str, float]) -> None:
         n = msg.length
         self.name = msg.name
         self.frame_id = msg.frame_id
@@ -422,16 +443,16 @@ class _Tx:
         self.cnt = _field(msg.get_signal_by_name(counter), n) if counter else None
         self.counter = 0
         self.ck_byte = -1
-        self.ck = None
+        self.ck: Checksum | None = None
         self.multiplexer: str | None = None   # raw plans of a multiplexed message: its multiplexer
         self.pages: dict[int, _Tx] = {}       # and a plan per page (this one: no page's signals)
-        if checksum:
+        if algorithm is not None:             # the map names an algorithm with a checksum, never without
             alg = CHECKSUMS[algorithm]
             self.ck_byte = alg.byte_index(n)
             self.ck = alg.compute
 
 
-def _frame_reason(rx: _Rx, msg: can.Message, t: float) -> str | None:
+def _frame_reason(rx: _Rx, msg: Received, t: float) -> str | None:
     """Why a frame of a known ID must be discarded (format, DLC, checksum, counter), or None.
     Tracks the counter: the first frame and the first after a gap resynchronise."""
     if msg.is_extended_id != rx.extended or msg.is_fd != rx.fd or msg.is_remote_frame:
@@ -519,7 +540,7 @@ class Codec:
         timeouts = [self.map.roles[r.name].timeout for r in roles]
         gap = spec.timeout if spec.timeout is not None else min(timeouts, default=math.inf)
         rx = _Rx(msg, roles, gap, spec.multiplexer, spec.multiplexer_ids)
-        if spec.checksum:
+        if spec.checksum_algorithm is not None:
             alg = CHECKSUMS[spec.checksum_algorithm]
             rx.ck_byte = alg.byte_index(msg.length)
             rx.ck = alg.compute
@@ -577,7 +598,7 @@ class Codec:
 
     # ---- decode
 
-    def decode(self, msg: can.Message, t: float) -> DecodeResult:
+    def decode(self, msg: Received, t: float) -> DecodeResult:
         """Check and decode one received frame into the store at time ``t`` (seconds)."""
         if msg.is_error_frame:
             self.error_frames += 1
@@ -615,7 +636,7 @@ class Codec:
         rx.consecutive_bad += 1
         return rx.results[reason]
 
-    def decode_signals(self, msg: can.Message, t: float) -> tuple[DecodeResult, dict | None]:
+    def decode_signals(self, msg: Received, t: float) -> tuple[DecodeResult, dict | None]:
         """Any message of the map (an output too: what an EPS or emulator receives) with the
         same frame checks, its own counter tracking, and cantools' decode to DBC units."""
         if msg.is_error_frame:
@@ -633,9 +654,9 @@ class Codec:
             return self._reject(rx, reason), None
         rx.accepted += 1
         rx.consecutive_bad = 0
-        values = self.db.get_message_by_name(rx.name).decode(msg.data, decode_choices=False, scaling=True,
+        values = self.db.get_message_by_name(rx.name).decode(bytes(msg.data), decode_choices=False, scaling=True,
                                                                 allow_excess=False)
-        return rx.results[None], values
+        return rx.results[None], cast(dict, values)     # a message without containers: a dict
 
     # ---- encode
 
@@ -678,7 +699,8 @@ class Codec:
         outside pages only, as a fault to inject."""
         lead = tx = self._raw_plan(message)
         if lead.multiplexer is not None:
-            tx = lead.pages.get(values.get(lead.multiplexer, lead.defaults[lead.multiplexer]), lead)
+            page: Any = values.get(lead.multiplexer, lead.defaults[lead.multiplexer])   # a page number, as sent
+            tx = lead.pages.get(page, lead)
             tx.counter = lead.counter
         for name in values:
             if name not in tx.defaults:

@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 from ..estimation.ekf import EkfOutput
 from ..estimation.smo import SmoResult
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 from .flags import Fault
 
 _NAN = math.nan
@@ -45,7 +45,7 @@ DISTURBANCE = "smo disturbance out of bounds"
 
 
 @dataclass(frozen=True)
-class EstimatorHealthParams:
+class EstimatorHealthParams(FrozenParams):
     nis_threshold: float = 25.0            # chi-square 1 dof, p = 5.7e-7 (5 sigma)
     nis_window: int = 10                   # ticks (M)
     nis_count: int = 5                     # exceedances in the window that make a fault (N)

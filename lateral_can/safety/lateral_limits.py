@@ -59,7 +59,7 @@ from typing import NamedTuple
 
 from ..control.feedforward import SteadyStateGains
 from ..models.vehicle import G, VehicleParams
-from ..numeric import isfinite, new_tuple
+from ..numeric import FrozenParams, isfinite, new_tuple
 from .flags import Limit
 
 _sin = math.sin
@@ -71,7 +71,7 @@ _ANGLE_RATE = int(Limit.ANGLE_RATE)
 
 
 @dataclass(frozen=True)
-class LateralLimits:
+class LateralLimits(FrozenParams):
     """Bounds on the commanded steering-wheel angle.
 
     max_lat_accel, max_lat_jerk: ISO 11270 (openpilot's ISO_LATERAL_ACCEL, MAX_LATERAL_JERK);

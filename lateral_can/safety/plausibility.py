@@ -47,7 +47,7 @@ from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 from lateral_can.models.vehicle import VehicleParams
-from lateral_can.numeric import new_tuple
+from lateral_can.numeric import FrozenParams, new_tuple
 
 __all__ = [
     "PAIR_LAT_STEER",
@@ -107,7 +107,7 @@ def role_reason(result: Plausibility, role: str) -> Reason:
 
 
 @dataclass(frozen=True)
-class PlausibilityParams:
+class PlausibilityParams(FrozenParams):
     """Physical bounds, rate limits, stuck and consistency settings, debounce times.
 
     Defaults: a road car (|psi'| <= 2 rad/s, |a_y| <= 15 m/s^2 = 1.5 g, reverse down to

@@ -21,7 +21,7 @@ from typing import NamedTuple
 from ..chain import ChainOutput, Mode
 from ..inputs import TickInput
 from ..models.vehicle import VehicleParams
-from ..numeric import new_tuple
+from ..numeric import FrozenParams, new_tuple
 from .engagement import ACTIVE, FAULT, OFF, RAMP_DOWN, Engagement, State, Transition
 from .estimator_health import EstimatorHealth, EstimatorHealthParams
 from .flags import Fault
@@ -39,7 +39,7 @@ _IDLE = Transition(OFF, Mode.OFF, False, None)   # before the first tick
 
 
 @dataclass(frozen=True)
-class SupervisorParams:
+class SupervisorParams(FrozenParams):
     overrun_bound: float = 0.005    # s: a tick later than this holds its torque (Limit.OVERRUN_HOLD)
     overrun_limit: int = 10         # that many late ticks in a row (the loop has not kept up for 0.1 s): Fault.OVERRUN
     bus_timeout: float = 0.1        # s without any frame (after the first): Fault.BUS_SILENT
@@ -54,7 +54,7 @@ class SupervisorParams:
 
 
 @dataclass(frozen=True)
-class SafetyParams:
+class SafetyParams(FrozenParams):
     """Each field is a configuration section of the same name."""
 
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
