@@ -171,6 +171,8 @@ class Replay:
         self._packed = bytearray()
         self._command = float(self.engage or 0)  # the switch played in shadow mode: off at the first tick
         self._steer = store.index.get("steer_angle", -1)
+        self._switch = store.index.get("command_mode", -1)     # our store's: the switch and angle target
+        self._target = store.index.get("command_angle", -1)
         self.ticks = 0
         self.frames = 0              # frames given to the replay (after the reader's filters)
         self.out_of_order = 0
@@ -232,17 +234,16 @@ class Replay:
         n = len(src.values)
         dst.values[:n] = src.values
         dst.times[:n] = src.times
-        index = dst.index
+        i = self._switch
         if self.engage == Mode.OFF:
-            dst.values[index["command_mode"]], dst.times[index["command_mode"]] = 0.0, t
+            dst.values[i], dst.times[i] = 0.0, t
             return
         engaged = self.controller.supervisor.engagement.state in _ENGAGED
         self._command = float(self.engage or 0) if self._command == 0.0 or engaged else 0.0
-        i = index["command_mode"]
         log_angle = i < n and t - src.times[i] <= src.timeouts[i] and src.values[i] == float(Mode.ANGLE)
         dst.values[i], dst.times[i] = self._command, t
         if not log_angle and self._steer >= 0:   # the log asks for no angle: follow the measured one
-            i = index["command_angle"]
+            i = self._target
             dst.values[i], dst.times[i] = dst.values[self._steer], dst.times[self._steer]
 
     def _record(self, t: float, r: TickResult) -> None:
