@@ -58,7 +58,7 @@ COMPILED = [
 
 def _plain_python(why: object) -> None:
     print(f"WARNING: lateral-can's compiled modules could not be built ({why}); "
-          "installing plain Python (sim about 1.7x slower, the same results)")
+          "installing plain Python (sim about 2x slower, the same results)")
 
 
 class OptionalBuildExt(build_ext):

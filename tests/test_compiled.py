@@ -105,7 +105,7 @@ def test_the_compiled_build_is_in_use():
     source = [m for m in modules if not _is_extension(m)]
     assert source == [], ("imported from source: the install fell back to plain Python (no C compiler?) or is "
                           "older than setup.py's list; pip install -e . again, or test the source with LATERAL_CAN_PURE=1")
-    assert not _is_extension("lateral_can.safety.torque_gate")      # the safety layer runs as its source
+    assert not any(_is_extension(f"lateral_can.safety.{m}") for m in ("torque_gate", "override"))  # mutation-tested source
 
 
 def test_the_configuration_sees_the_sources_field_types():
