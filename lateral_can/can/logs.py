@@ -57,18 +57,14 @@ CANDUMP = ".log"
 CAN_ERR_FLAG = 0x20000000
 CAN_EFF_MASK = 0x1FFFFFFF
 FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
-_CHUNK = 1 << 20           # characters read at a time (progress is reported per chunk)
+_CHUNK = 1 << 20           # bytes read at a time (progress is reported per chunk)
 _HEX = frozenset("0123456789abcdefABCDEF")
 _OTHER_SPACE = (b"\t", b"\r", b"\v", b"\f", b"\x1c", b"\x1d", b"\x1e", b"\x1f")  # str.split's, not ' ' '\n'
 _HEXVAL = np.full(256, 16, np.uint8)     # a character's hex digit value, 16 for no digit
 _HEXVAL[np.frombuffer(b"0123456789", np.uint8)] = np.arange(10)
 _HEXVAL[np.frombuffer(b"abcdef", np.uint8)] = _HEXVAL[np.frombuffer(b"ABCDEF", np.uint8)] = np.arange(10, 16)
-_BACK8 = np.arange(8, 0, -1)
-_AHEAD16 = np.arange(16)
-_WEIGHTS3 = 16 ** np.arange(2, -1, -1, dtype=np.int64)
-_WEIGHTS8 = 16 ** np.arange(7, -1, -1, dtype=np.int64)
-_BACK17 = np.arange(17, 0, -1)           # '%d.%06d': up to 10 integer digits, the point, 6 decimals
-_POWERS17 = np.array([10 ** k for k in range(15, 5, -1)] + [0] + [10 ** k for k in range(5, -1, -1)], np.int64)
+_BACK8 = np.arange(8, 0, -1)             # the 8 characters before a position
+_AHEAD16 = np.arange(16)                 # a classic frame's 16 hex digits after one
 
 
 class LogError(ValueError):
@@ -127,7 +123,7 @@ class Log:
     these arbitration IDs only (None: all; error frames always).  After iterating:
     ``frames`` (every frame in the file), ``per_channel`` (frames per channel),
     ``first`` / ``last`` (timestamps of the first and last frame in the file, any channel
-    and ID).  ``progress(n)``: called with the characters read since its last call
+    and ID).  ``progress(n)``: called with the bytes read (of the text, a .gz decompressed) since its last call
     (candump only; python-can's readers do not tell).
     """
 
