@@ -421,7 +421,7 @@ class _Tx:
     __slots__ = ("name", "frame_id", "extended", "fd", "dlc", "encode_fields", "params", "defaults",
                  "cnt", "counter", "ck_byte", "ck", "multiplexer", "pages")
 
-    def __init__(self, msg: Message, counter: str | None, checksum: str | None, algorithm: str | None,
+    def __init__(self, msg: Message, counter: str | None, algorithm: str | None,
                  params: Sequence[str], fields: Sequence[_TxField], constants: Mapping[str, float],
                  defaults: dict[str, float]) -> None:
         n = msg.length
@@ -446,7 +446,7 @@ class _Tx:
         self.ck: Checksum | None = None
         self.multiplexer: str | None = None   # raw plans of a multiplexed message: its multiplexer
         self.pages: dict[int, _Tx] = {}       # and a plan per page (this one: no page's signals)
-        if algorithm is not None:             # the map names an algorithm with a checksum, never without
+        if algorithm is not None:             # the map names one with a checksum signal, never without
             alg = CHECKSUMS[algorithm]
             self.ck_byte = alg.byte_index(n)
             self.ck = alg.compute
@@ -563,7 +563,7 @@ class Codec:
         spec = self.map.messages[name]
         fields = [_TxField(o.name, _field(msg.get_signal_by_name(o.signal), msg.length), o.range[0], o.range[1],
                            1.0 / o.scale) for o in outs]
-        tx = _Tx(msg, spec.counter, spec.checksum, spec.checksum_algorithm, group, fields, spec.constants, {})
+        tx = _Tx(msg, spec.counter, spec.checksum_algorithm, group, fields, spec.constants, {})
         self._tx[name] = tx
         return tx
 
@@ -593,7 +593,7 @@ class Codec:
     def _signals_tx(msg: Message, spec: MessageSpec, sigs: Sequence[Signal]) -> _Tx:
         fields = [_TxField(s.name, _field(s, msg.length), *raw_range(s), 1.0) for s in sigs]
         defaults = {s.name: spec.constants.get(s.name, 0.0) for s in sigs}
-        return _Tx(msg, spec.counter, spec.checksum, spec.checksum_algorithm, [s.name for s in sigs], fields,
+        return _Tx(msg, spec.counter, spec.checksum_algorithm, [s.name for s in sigs], fields,
                    {}, defaults)
 
     # ---- decode
