@@ -255,17 +255,14 @@ class Replay:
         curvature = ekf.yaw_rate / v if ekf.valid and v >= MIN_CURVATURE_SPEED else _NAN
         # the supervisor's own verdict of this tick (Supervisor.before stored it in its monitor)
         verdict = self.controller.supervisor.plausibility.verdict
+        shadow: tuple = ()
         if self.shadow:
             rec = self.recorded.at(t) if self.recorded is not None else (_NAN, _NAN)
-            self._packed += self._row.pack(
-                t, *src.values, *src.times, out.beta, out.bank_angle, ekf.yaw_rate, v, curvature, out.disturbance,
-                r.inp.estimation_ready, ekf.valid, s.state, s.faults, s.limits, verdict.mask,
-                self._command if self.engage is not None else r.inp.requested, out.mode,
-                s.request, s.torque, s.active, out.theta_des, out.delta_des, out.kappa_est, *rec)
-        else:
-            self._packed += self._row.pack(
-                t, *src.values, *src.times, out.beta, out.bank_angle, ekf.yaw_rate, v, curvature, out.disturbance,
-                r.inp.estimation_ready, ekf.valid, s.state, s.faults, s.limits, verdict.mask)
+            shadow = (self._command if self.engage is not None else r.inp.requested, out.mode,
+                      s.request, s.torque, s.active, out.theta_des, out.delta_des, out.kappa_est, *rec)
+        self._packed += self._row.pack(
+            t, *src.values, *src.times, out.beta, out.bank_angle, ekf.yaw_rate, v, curvature, out.disturbance,
+            r.inp.estimation_ready, ekf.valid, s.state, s.faults, s.limits, verdict.mask, *shadow)
 
     # ---- results
 
