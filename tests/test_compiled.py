@@ -89,6 +89,14 @@ else:
 """
 
 
+def assert_same_trace(ours: dict[str, np.ndarray], source: str) -> None:
+    """Every column of the trace the source run saved to ``source``.npz, equal to the bit (NaN = NaN)."""
+    theirs = np.load(source + ".npz")
+    assert sorted(theirs.files) == sorted(ours)
+    differ = [k for k in ours if not np.array_equal(ours[k], theirs[k], equal_nan=True)]
+    assert differ == [], f"{differ}: first difference at row {np.argmax(ours[differ[0]] != theirs[differ[0]])}"
+
+
 def from_source(*args: str) -> str:
     proc = subprocess.run([sys.executable, "-c", FROM_SOURCE, *args], env={**os.environ, "LATERAL_CAN_PURE": "1"},
                           capture_output=True, text=True, timeout=300)
@@ -131,10 +139,7 @@ def test_compiled_and_source_agree_to_the_bit(tmp_path, name, ttc, sac):
     out = str(tmp_path / "source")
     from_source(name, ttc, sac, out)
     ours = run_case(name, ttc, sac)
-    theirs = np.load(out + ".npz")
-    assert sorted(theirs.files) == sorted(ours.trace)
-    differ = [k for k in ours.trace if not np.array_equal(ours.trace[k], theirs[k], equal_nan=True)]
-    assert differ == [], f"first difference at row {np.argmax(ours.trace[differ[0]] != theirs[differ[0]])}"
+    assert_same_trace(ours.trace, out)
     timed = ("tick_work_p99_us", "tick_work_p50_us")                 # wall-clock figures
     source = json.loads(Path(out + ".json").read_text())
     assert same({k: v for k, v in ours.metrics.items() if k not in timed}, {k: v for k, v in source.items() if k not in timed})
@@ -150,8 +155,6 @@ def test_compiled_and_source_replay_a_log_alike(tmp_path, log, mode):
     out = str(tmp_path / "source")
     from_source("replay", log, mode, out)
     trace, summary = replay_case(log, mode)
-    theirs = np.load(out + ".npz")
-    assert sorted(theirs.files) == sorted(trace) and len(trace["t"]) > 700
-    differ = [k for k in trace if not np.array_equal(trace[k], theirs[k], equal_nan=True)]
-    assert differ == [], f"{differ}: first difference at row {np.argmax(trace[differ[0]] != theirs[differ[0]])}"
+    assert len(trace["t"]) > 700
+    assert_same_trace(trace, out)
     assert same(json.loads(json.dumps(summary)), json.loads(Path(out + ".json").read_text()))
