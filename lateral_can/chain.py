@@ -18,9 +18,11 @@ angle mode the request is an explicit steering-wheel angle, so only the angle an
 rate bounds apply (ISO 11270's acceleration and jerk are bounds on a commanded path).
 While the limiter cuts, the TTC's adaptation is frozen (its adaptive laws would
 integrate an error the cut command cannot remove: engaging 0.1 m off the path at 20 m/s
-then grew into an 18 m oscillation), and from an engagement on the TTC tracks a merge path
-(control/merge.py) from the car to the path, within half the ISO bounds, so it starts
-from no error instead of a step.
+then grew into an 18 m oscillation); its slow offset integrator (the ABS's slip bias) holds
+only while the acceleration bound cuts, the saturation it would wind up on, and runs through
+the jerk and rate clips of command jitter (docs/derivations/ttc.md, section 12).  From an
+engagement on the TTC tracks a merge path (control/merge.py) from the car to the path,
+within half the ISO bounds, so it starts from no error instead of a step.
 
 Controllers are chosen by name (`TTCS`, `SACS`); any TTC cascades with any SAC.
 The chain holds the controller's nominal models (`vehicle`, `eps`): every block is
@@ -50,6 +52,7 @@ from .estimation.smo import SlidingModeObserver, SmoParams, SmoResult
 from .models.eps import EpsParams
 from .models.vehicle import VehicleParams
 from .numeric import FrozenParams, new_tuple
+from .safety.flags import Limit
 from .safety.lateral_limits import LateralLimiter, LateralLimits
 
 # name -> (class, its parameter dataclass); constructors take (params, model[, ...])
@@ -154,6 +157,7 @@ class Chain:
         self._limit = params.eps.torque_limit
         self._mode = Mode.OFF
         self._cut = False          # the lateral limiter cut the last tick's command: the TTC does not adapt
+        self._saturated = False    # ... by its acceleration bound: the TTC's integrator holds too
         self.merge = MergePath(params.merge)
 
     def blocks(self) -> dict[str, Any]:
@@ -197,7 +201,7 @@ class Chain:
             ttc = self.ttc.step(dt, new_tuple(TTCInput, (path[0] - m[0], path[1] - m[1], kappa - m[2],
                                                          kappa_rate - speed * m[3], speed, yaw_rate, beta, delta,
                                                          bank)),
-                                adapt and not self._cut)
+                                adapt and not self._cut, adapt and not self._saturated)
             delta_des, valid, kappa_est = ttc[0], ttc[1] and path[2], ttc[2]
             target = delta_des * ratio
         else:
@@ -210,6 +214,7 @@ class Chain:
         lim = limiter.step(dt, theta_ref, speed, bank_angle)
         limits = lim[1]
         self._cut = limits != 0
+        self._saturated = (limits & _LAT_ACCEL) != 0
         if limits:
             ref = new_tuple(Reference, (lim[0], (lim[0] - previous) / dt, 0.0))
         sac = self.sac.step(dt, new_tuple(SACInput, (ref[0], ref[1], ref[2], steer_angle, obs)), adapt)
@@ -222,3 +227,4 @@ class Chain:
 
 # Hot path: enum members looked up once (about 0.2 us per lookup in CPython 3.11).
 _OFF, _CASCADE = Mode.OFF, Mode.CASCADE
+_LAT_ACCEL = int(Limit.LAT_ACCEL)

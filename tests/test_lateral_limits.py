@@ -580,6 +580,32 @@ def test_the_limiter_in_the_loop_does_not_wind_up_the_ttc():
     assert result.metrics["lat_err_max_m"] <= 0.11 and result.metrics["lat_err_final_m"] <= 0.02
 
 
+@pytest.mark.parametrize("bound", ["jerk", "accel"])
+def test_a_cut_holds_the_ttc_laws_and_only_a_saturation_holds_its_slip_bias(bound):
+    """The ABS cascade on a 0.003 1/m curve at 20 m/s with one ISO bound so tight that it cuts most
+    ticks.  After a tick the limiter cut, the curvature, vartheta and p laws hold whichever bound
+    cut; the slip-bias integral runs on through a jerk clip (command jitter) and holds after an
+    acceleration cut (a saturation it would wind up on; ttc.md section 12)."""
+    from lateral_can.chain import ChainInput, ChainParams
+    tight = {"jerk": LateralLimits(max_lat_jerk=1e-6, max_lat_accel=math.inf),
+             "accel": LateralLimits(max_lat_accel=1e-3, max_lat_jerk=math.inf)}[bound]
+    bit = {"jerk": Limit.LAT_JERK, "accel": Limit.LAT_ACCEL}[bound]
+    chain = Chain(ChainParams(lateral_limits=tight))
+    ttc = chain.ttc
+    inp = ChainInput(0.06, 1.2, 20.0, 0.19, 3.0, 0.05, 0.001, 0.003, 0.0, Mode.CASCADE)
+    state = lambda: (ttc.kappa_hat, ttc.vartheta_hat, ttc.p_hat, ttc.slip_bias)
+    cut = 0
+    limits, before = chain.step(DT, inp).limits, state()
+    for _ in range(300):
+        after_limits, after = chain.step(DT, inp).limits, state()
+        if limits:
+            cut += 1
+            assert limits & bit and after[:3] == before[:3]
+            assert (after[3] != before[3]) if bound == "jerk" else (after[3] == before[3])
+        limits, before = after_limits, after
+    assert cut >= 100 and ttc.slip_bias != 0.0
+
+
 def test_the_chain_anchors_the_window_every_tick_engaged_or_not():
     """The chain hands the limiter the measured angle and accelerometer at every tick, also while
     off.  A car that reads 0.4 m/s^2 more than the model says of its 10 deg at 20 m/s: after 3 s

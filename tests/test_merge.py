@@ -2,6 +2,7 @@
 bounds, bad input, and in the closed loop the re-engagement it exists for."""
 
 import asyncio
+import dataclasses
 import math
 
 import numpy as np
@@ -12,6 +13,7 @@ from hypothesis import strategies as st
 from lateral_can.control.merge import A2, A3, B2, B3, C3, MergeParams, MergePath, merge_length
 from lateral_can.demo import run_demo
 from lateral_can.scenarios import load, service_config
+from lateral_can.sim import SimConfig, run
 
 DT = 0.01
 
@@ -93,15 +95,26 @@ def test_params_are_checked(key, value):
         MergeParams(**{key: value})
 
 
-def test_re_engaging_off_the_path_merges_instead_of_limit_cycling():
+def test_re_engaging_off_the_path_merges():
     """fault-bus-silent: the bus silent 2-3 s, the driver switches off and on at 4.5/4.7 s with the
-    car 1.1 m off and drifting at 0.9 m/s.  Merging (defaults) it is back on the path: 0.03 m in the
-    last second.  Without a merge (a 0.01 s one: the TTC sees the step) the ISO jerk and
-    acceleration limits cut its commands and the loop limit-cycles: +-27 deg at the wheel and
-    0.72 m off in the last second (measured), as before the merge path."""
+    car 1.1 m off and drifting at 0.9 m/s.  Merging (defaults) it is back on the path: 0.037 m in the
+    last second (measured)."""
     spec = load("fault-bus-silent")
-    config = service_config(spec)
-    step = service_config(spec, overrides=["merge.min_time=0.01", "merge.max_time=0.01"])
-    merged, stepped = (asyncio.run(run_demo(spec, c, fast=True)).metrics for c in (config, step))
-    assert merged["lat_err_final_m"] <= 0.05
-    assert stepped["lat_err_final_m"] >= 0.4
+    merged = asyncio.run(run_demo(spec, service_config(spec), fast=True)).metrics
+    assert merged["lat_err_max_m"] >= 1.0 and merged["lat_err_final_m"] <= 0.05
+
+
+@pytest.mark.parametrize("e_psi", [-0.045, 0.045])
+def test_engaging_off_the_path_without_a_merge_limit_cycles(e_psi):
+    """Engaging 1.1 m off at 20 m/s, drifting at 0.9 m/s towards the path or away from it.  Without a
+    merge (a 0.01 s one: the TTC sees the step) the ISO jerk and acceleration limits cut its commands
+    and the loop limit-cycles: 1.6 / 4.0 m off at the end (measured), as before the merge path; with
+    the merge 0.004 m."""
+    spec = {"name": "engage-far", "mode": "cascade", "duration": 10.0, "speed": 20.0,
+            "initial": {"e_y": 1.1, "e_psi": e_psi}}
+    config = SimConfig()
+    step = dataclasses.replace(config, chain=dataclasses.replace(config.chain,
+                                                                 merge=MergeParams(min_time=0.01, max_time=0.01)))
+    merged, stepped = (run(spec, c).metrics for c in (config, step))
+    assert merged["lat_err_final_m"] <= 0.01
+    assert stepped["lat_err_final_m"] >= 1.0

@@ -279,13 +279,21 @@ def test_slip_bias_bound_freeze_and_speed_scaling():
     for _ in range(5000):
         ctrl.step(0.01, off_path)
     assert ctrl.slip_bias == -p.slip_bias_max
-    ctrl.step(0.01, TTCInput(-0.5, 0.0, 0.0, 0.0, 20.0, 0.0), adapt=False)   # frozen with the other laws
+    back = TTCInput(-0.5, 0.0, 0.0, 0.0, 20.0, 0.0)
+    ctrl.step(0.01, back, adapt=False)                          # integrate as adapt: frozen with the other laws
     assert ctrl.slip_bias == -p.slip_bias_max
+    laws = (ctrl.kappa_hat, ctrl.vartheta_hat, ctrl.p_hat)
+    ctrl.step(0.01, back, adapt=False, integrate=True)          # the laws hold, b_hat runs (a jerk clip)
+    assert (ctrl.kappa_hat, ctrl.vartheta_hat, ctrl.p_hat) == laws
+    assert ctrl.slip_bias == pytest.approx(-p.slip_bias_max + 0.025 * 0.01, rel=1e-12)
+    held = ABSTracker(p, VP)
+    held.step(0.01, off_path, integrate=False)                  # b_hat holds, the laws run
+    assert held.slip_bias == 0.0 and held.kappa_hat != 0.0
     fast = ABSTracker(p, VP)
-    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 25.0, 0.0))   # up to 25 m/s it integrates, above it holds
-    assert fast.slip_bias == pytest.approx(-5.0 / (5.0 * 25.0) * 0.5 * 0.01, rel=1e-12)
+    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 31.0, 0.0))   # up to 31 m/s it integrates, above it holds
+    assert fast.slip_bias == pytest.approx(-5.0 / (5.0 * 31.0) * 0.5 * 0.01, rel=1e-12)
     held = fast.slip_bias
-    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 25.01, 0.0))
+    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 31.01, 0.0))
     assert fast.slip_bias == held
     ctrl.reset()
     assert ctrl.slip_bias == 0.0

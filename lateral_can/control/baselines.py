@@ -9,8 +9,8 @@ vehicle", ISO signs, so positive errors need a positive, left, road-wheel angle)
 - ``LqrTracker``: discrete LQR on [e_y, e_psi, beta, psi'] of the bicycle model (2.10),
   (5.4)-(5.5), gains scheduled on speed, steady-state feedforward (5.34)-(5.35).
 
-None is part of the seed.  None has adaptive state: ``adapt`` is accepted for the
-interface and ignored (it changes nothing).  The only state is the last good output,
+None is part of the seed.  None has adaptive state: ``adapt`` and ``integrate`` are accepted
+for the interface and ignored (they change nothing).  The only state is the last good output,
 returned with ``valid=False`` on bad input.  Derivations: docs/derivations/baselines.md.
 """
 
@@ -101,7 +101,7 @@ class StanleyTracker(_Baseline):
         self._ss = SteadyStateGains(vehicle)
         self.reset()
 
-    def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput:
+    def step(self, dt: float, inp: TTCInput, adapt: bool = True, integrate: bool | None = None) -> TTCOutput:
         p = self.params
         e_y, e_psi, kappa, v, r = inp.e_y, inp.e_psi, inp.kappa, inp.v, inp.yaw_rate
         if not (isfinite(dt) and dt > 0.0 and isfinite(e_y) and isfinite(e_psi) and isfinite(kappa)
@@ -162,7 +162,7 @@ class PurePursuitTracker(_Baseline):
         ld = p.k_ld * v
         return p.min_lookahead if ld < p.min_lookahead else (p.max_lookahead if ld > p.max_lookahead else ld)
 
-    def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput:
+    def step(self, dt: float, inp: TTCInput, adapt: bool = True, integrate: bool | None = None) -> TTCOutput:
         p = self.params
         e_y, e_psi, kappa, v = inp.e_y, inp.e_psi, inp.kappa, inp.v
         if not (isfinite(dt) and dt > 0.0 and isfinite(e_y) and isfinite(e_psi) and isfinite(kappa)
@@ -281,7 +281,7 @@ class LqrTracker(_Baseline):
         return (lo[0] + w * (hi[0] - lo[0]), lo[1] + w * (hi[1] - lo[1]),
                 lo[2] + w * (hi[2] - lo[2]), lo[3] + w * (hi[3] - lo[3]))
 
-    def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput:
+    def step(self, dt: float, inp: TTCInput, adapt: bool = True, integrate: bool | None = None) -> TTCOutput:
         p = self.params
         e_y, e_psi, kappa, v, r, beta = inp.e_y, inp.e_psi, inp.kappa, inp.v, inp.yaw_rate, inp.beta
         if not (isfinite(dt) and dt > 0.0 and isfinite(e_y) and isfinite(e_psi) and isfinite(kappa)

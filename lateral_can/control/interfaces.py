@@ -8,7 +8,10 @@ torque request.  Any TTC cascades with any SAC (pinion = steering_ratio * road w
 Every block is a small class with frozen parameters, explicit state, ``reset()``
 and ``step(dt, inp, adapt=True)``.  ``adapt=False`` freezes integrators and
 adaptive laws (used while the controller is not engaged) without changing the
-output law.  A step given non-finite input, dt <= 0 or an unusable speed returns
+output law.  A TTC's step also takes ``integrate`` (None: as ``adapt``): whether its
+slow offset integrators run, held apart from the adaptive laws because the chain
+freezes those on any cut of the lateral limiter and the integrators only on a
+saturation (docs/derivations/ttc.md, section 12).  A step given non-finite input, dt <= 0 or an unusable speed returns
 ``valid=False`` with a safe output (zero torque, or the last good angle) and
 leaves the state untouched; it never raises.
 """
@@ -67,7 +70,7 @@ class SACOutput(NamedTuple):
 
 class TrajectoryTracker(Protocol):
     def reset(self) -> None: ...
-    def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput: ...
+    def step(self, dt: float, inp: TTCInput, adapt: bool = True, integrate: bool | None = None) -> TTCOutput: ...
 
 
 class SteeringAngleController(Protocol):

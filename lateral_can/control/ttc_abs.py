@@ -28,8 +28,10 @@ feedforward's model is off.
 
 Heading reference x2 = v*(e_psi - beta_ref - b_hat): beta_ref "scheduled" (ttc.md section 11)
 is beta_ss(kappa_hat) where that keeps the curvature loop's sign through z3 and the EKF's beta
-below about 10 m/s; b_hat' = -(c1/(T*v))*x1 up to 25 m/s (section 12) removes the steady offset
-x1 = -v*(beta - beta_ref)/c1 that any error of beta_ref leaves.  Derivation:
+below about 10 m/s; b_hat' = -(c1/(T*v))*x1 up to 31 m/s (section 12) removes the steady offset
+x1 = -v*(beta - beta_ref)/c1 that any error of beta_ref leaves.  b_hat runs while ``integrate``
+(None: as ``adapt``) and outside the dead zone: the chain holds it only while the lateral limiter's
+acceleration bound cuts, not on the jerk clips that freeze the three laws.  Derivation:
 docs/derivations/ttc.md.
 """
 
@@ -79,7 +81,7 @@ class ABSParams(FrozenParams):
     schedule_from: float = 0.5  # "scheduled": steady_state while x = (c1 + c2)*B(v)/v <= schedule_from,
     schedule_to: float = 1.0    #   measured from x >= schedule_to, linear between (B = dbeta_ss/dkappa)
     slip_integral_time: float = 5.0     # s, time constant of the slip bias b_hat (math.inf: off; ttc.md s. 12)
-    slip_integral_speed: float = 25.0   # m/s: above it b_hat holds (the under-damped loop of ttc.md s. 9)
+    slip_integral_speed: float = 31.0   # m/s: above it b_hat holds (the under-damped loop of ttc.md s. 9, 12)
     slip_bias_max: float = math.radians(1.0)   # rad, |b_hat| <= slip_bias_max
     min_speed: float = 1.0      # m/s
 
@@ -173,7 +175,7 @@ class ABSTracker:
         ss = self._ss
         return _blend(self._c12 * (ss.b0 + ss.b1 * v * v) / v, *self._schedule)
 
-    def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput:
+    def step(self, dt: float, inp: TTCInput, adapt: bool = True, integrate: bool | None = None) -> TTCOutput:
         e_y, e_psi, kappa, kappa_rate, v, yaw_rate, beta, _, bank = inp
         if not (_isfinite(e_y + e_psi + kappa + kappa_rate + v + yaw_rate + beta + dt)
                 and dt > 0.0 and v >= self.params.min_speed):
@@ -201,7 +203,8 @@ class ABSTracker:
         theta1_hat = q * kh
         z2 = x2 + self._c1 * x1
         z3 = x3 + k1 * x1 + c12 * x2 + theta1_hat
-        adapting = adapt and (x1 * x1 + z2 * z2 + z3 * z3) > self._dz2
+        outside = (x1 * x1 + z2 * z2 + z3 * z3) > self._dz2
+        adapting = adapt and outside
         if adapting:
             kmax = self._kmax
             g1 = self._g1 if v <= self._l1_speed else self._g1 * self._l1_speed / v
@@ -218,10 +221,10 @@ class ABSTracker:
             self.kappa_hat = k_new
             self.vartheta_hat = self._vt_lo if vt_new < self._vt_lo else (self._vt_hi if vt_new > self._vt_hi else vt_new)
             self.p_hat = self._p_lo if p_new < self._p_lo else (self._p_hi if p_new > self._p_hi else p_new)
-            gain, v_max, b_max = self._bias        # b_hat' = -(c1/(T v)) x1 up to v_max
-            if v <= v_max:
-                b = self.slip_bias - dt * gain / v * x1
-                self.slip_bias = b_max if b > b_max else (-b_max if b < -b_max else b)
+        gain, v_max, b_max = self._bias            # b_hat' = -(c1/(T v)) x1 up to v_max
+        if outside and v <= v_max and (adapt if integrate is None else integrate):
+            b = self.slip_bias - dt * gain / v * x1
+            self.slip_bias = b_max if b > b_max else (-b_max if b < -b_max else b)
         ff = self._ff.steer(k_ff, kappa_hat_rate if self._ff_estimate else kappa_rate, v, bank)
         design = self._design_gain * k_ff
         delta += ff - design

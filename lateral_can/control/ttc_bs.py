@@ -87,7 +87,7 @@ class BSTracker:
     def reset(self) -> None:
         self.last_delta = 0.0
 
-    def step(self, dt: float, inp: TTCInput, adapt: bool = True) -> TTCOutput:
+    def step(self, dt: float, inp: TTCInput, adapt: bool = True, integrate: bool | None = None) -> TTCOutput:
         e_y, e_psi, kappa, kappa_rate, v, yaw_rate, beta, _, bank = inp
         if not (_isfinite(e_y + e_psi + kappa + kappa_rate + v + yaw_rate + beta + dt)
                 and dt > 0.0 and v >= self.params.min_speed):
