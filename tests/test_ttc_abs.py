@@ -290,10 +290,10 @@ def test_slip_bias_bound_freeze_and_speed_scaling():
     held.step(0.01, off_path, integrate=False)                  # b_hat holds, the laws run
     assert held.slip_bias == 0.0 and held.kappa_hat != 0.0
     fast = ABSTracker(p, VP)
-    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 31.0, 0.0))   # up to 31 m/s it integrates, above it holds
-    assert fast.slip_bias == pytest.approx(-5.0 / (5.0 * 31.0) * 0.5 * 0.01, rel=1e-12)
+    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 25.0, 0.0))   # up to 25 m/s it integrates, above it holds
+    assert fast.slip_bias == pytest.approx(-5.0 / (5.0 * 25.0) * 0.5 * 0.01, rel=1e-12)
     held = fast.slip_bias
-    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 31.01, 0.0))
+    fast.step(0.01, TTCInput(0.5, 0.0, 0.0, 0.0, 25.01, 0.0))
     assert fast.slip_bias == held
     ctrl.reset()
     assert ctrl.slip_bias == 0.0

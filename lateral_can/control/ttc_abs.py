@@ -28,7 +28,7 @@ feedforward's model is off.
 
 Heading reference x2 = v*(e_psi - beta_ref - b_hat): beta_ref "scheduled" (ttc.md section 11)
 is beta_ss(kappa_hat) where that keeps the curvature loop's sign through z3 and the EKF's beta
-below about 10 m/s; b_hat' = -(c1/(T*v))*x1 up to 31 m/s (section 12) removes the steady offset
+below about 10 m/s; b_hat' = -(c1/(T*v))*x1 up to 25 m/s (section 12) removes the steady offset
 x1 = -v*(beta - beta_ref)/c1 that any error of beta_ref leaves.  b_hat runs while ``integrate``
 (None: as ``adapt``) and outside the dead zone: the chain holds it only while the lateral limiter's
 acceleration bound cuts, not on the jerk clips that freeze the three laws.  Derivation:
@@ -81,7 +81,7 @@ class ABSParams(FrozenParams):
     schedule_from: float = 0.5  # "scheduled": steady_state while x = (c1 + c2)*B(v)/v <= schedule_from,
     schedule_to: float = 1.0    #   measured from x >= schedule_to, linear between (B = dbeta_ss/dkappa)
     slip_integral_time: float = 5.0     # s, time constant of the slip bias b_hat (math.inf: off; ttc.md s. 12)
-    slip_integral_speed: float = 31.0   # m/s: above it b_hat holds (the under-damped loop of ttc.md s. 9, 12)
+    slip_integral_speed: float = 25.0   # m/s: above it b_hat holds (the under-damped loop of ttc.md s. 9)
     slip_bias_max: float = math.radians(1.0)   # rad, |b_hat| <= slip_bias_max
     min_speed: float = 1.0      # m/s
 
