@@ -157,8 +157,8 @@ def test_abs_curvature_estimate_on_average_and_where_it_fails():
 def test_curvature_tracking_converges_and_the_yaw_rate_jitters_above_v_kappa():
     """The seed (5.2.2, 5.3.2): the errors converge at constant curvature and the yaw rate does
     not exceed v*kappa.  Measured: ramp 0.003 lateral error 0.015 m max, 0.005 m in the last
-    second; ramp 0.001 0.017 / 0.008 m.  The yaw rate does exceed v*kappa, by the cascade's
-    steering jitter: peaks 0.0745 / 0.060, 0.0387 / 0.025 rad/s (true yaw rate; sine 0.005:
+    second; ramp 0.001 0.018 / 0.007 m.  The yaw rate does exceed v*kappa, by the cascade's
+    steering jitter: peaks 0.0745 / 0.060, 0.038 / 0.025 rad/s (true yaw rate; sine 0.005:
     0.091 / 0.075)."""
     for name, final in (("ttc-ramp-0.003", 0.01), ("ttc-ramp-0.001", 0.015)):
         c = ev.curvature_tracking(name)
