@@ -11,9 +11,9 @@ adaptive laws (used while the controller is not engaged) without changing the
 output law.  A TTC's step also takes ``integrate`` (None: as ``adapt``): whether its
 slow offset integrators run, held apart from the adaptive laws because the chain
 freezes those on any cut of the lateral limiter and the integrators only on a
-saturation (docs/derivations/ttc.md, section 12).  A step given non-finite input, dt <= 0 or an unusable speed returns
-``valid=False`` with a safe output (zero torque, or the last good angle) and
-leaves the state untouched; it never raises.
+saturation (docs/derivations/ttc.md, section 12).  A step given non-finite input,
+dt <= 0 or an unusable speed returns ``valid=False`` with a safe output (zero
+torque, or the last good angle) and leaves the state untouched; it never raises.
 """
 
 from __future__ import annotations
