@@ -27,6 +27,7 @@ COMPILED = [
     "lateral_can/estimation/path_predictor.py",
     "lateral_can/estimation/rls.py",
     "lateral_can/estimation/smo.py",
+    "lateral_can/estimation/stiffness.py",
     "lateral_can/control/abs_sac.py",
     "lateral_can/control/baselines.py",
     "lateral_can/control/feedforward.py",

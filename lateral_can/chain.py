@@ -1,6 +1,8 @@
 """One 100 Hz tick of the observer and controller chain (pure; the shell owns time and I/O).
 
     inputs --> EKF (beta, yaw rate, v, bank)                     2.2.1
+           --> [stiffness] the cornering-stiffness factor, learnt in steady cornering;
+               it retunes the EKF's and the ABS TTC's model  (an option: docs/derivations/stiffness.md)
            --> SMO (pinion angle, rate, lumped load torque)      4.2.1
            --> path predictor (camera frames -> 100 Hz)  [cascade]
            --> TTC (path errors -> road-wheel angle)  [cascade]  5
@@ -49,6 +51,7 @@ from .control.ttc_bs import BSParams, BSTracker
 from .estimation.ekf import EkfOutput, EkfParams, LateralEkf
 from .estimation.path_predictor import PathPredictor, PathPredictorParams
 from .estimation.smo import SlidingModeObserver, SmoParams, SmoResult
+from .estimation.stiffness import StiffnessEstimator, StiffnessParams, scaled
 from .models.eps import EpsParams
 from .models.vehicle import VehicleParams
 from .numeric import FrozenParams, new_tuple
@@ -91,6 +94,7 @@ class ChainParams(FrozenParams):
     path: PathPredictorParams = field(default_factory=PathPredictorParams)
     lateral_limits: LateralLimits = field(default_factory=LateralLimits)
     merge: MergeParams = field(default_factory=MergeParams)
+    stiffness: StiffnessParams = field(default_factory=StiffnessParams)
 
     def __post_init__(self) -> None:
         for layer, name, table, params in (("ttc", self.ttc, TTCS, self.ttc_params),
@@ -159,18 +163,34 @@ class Chain:
         self._cut = False          # the lateral limiter cut the last tick's command: the TTC does not adapt
         self._saturated = False    # ... by its acceleration bound: the TTC's integrator holds too
         self.merge = MergePath(params.merge)
+        # the stiffness factor retunes the EKF and (if it has retune) the TTC; None: off
+        self.stiffness = StiffnessEstimator(params.stiffness, params.vehicle) if params.stiffness.enabled else None
+        self._factor = 1.0
 
     def blocks(self) -> dict[str, Any]:
         """The chain's blocks by attribute name."""
-        return {"ekf": self.ekf, "smo": self.smo, "ttc": self.ttc, "sac": self.sac, "reference": self.reference,
-                "angle_reference": self.angle_reference, "path": self.path, "limiter": self.limiter,
-                "angle_limiter": self.angle_limiter, "merge": self.merge}
+        blocks = {"ekf": self.ekf, "smo": self.smo, "ttc": self.ttc, "sac": self.sac, "reference": self.reference,
+                  "angle_reference": self.angle_reference, "path": self.path, "limiter": self.limiter,
+                  "angle_limiter": self.angle_limiter, "merge": self.merge}
+        if self.stiffness is not None:
+            blocks["stiffness"] = self.stiffness
+        return blocks
 
     def reset(self) -> None:
         for block in self.blocks().values():
             block.reset()
         self.limiter.forget()
         self._mode = Mode.OFF
+        if self._factor != 1.0:
+            self._retune(1.0)
+
+    def _retune(self, factor: float) -> None:
+        """The EKF and the TTC on the model with its cornering stiffnesses times factor."""
+        vehicle = scaled(self.params.vehicle, factor)
+        self.ekf.retune(vehicle)
+        if hasattr(self.ttc, "retune"):
+            self.ttc.retune(vehicle)
+        self._factor = factor
 
     def step(self, dt: float, inp: ChainInput, adapt: bool = True) -> ChainOutput:
         (yaw_rate, lat_accel, speed, steer_angle, torque_applied, e_y, e_psi, kappa, kappa_rate,
@@ -178,6 +198,10 @@ class Chain:
         ratio = self._ratio
         delta = steer_angle / ratio
         ekf = self.ekf.step(dt, yaw_rate, lat_accel, speed, delta)
+        if self.stiffness is not None:
+            factor = self.stiffness.step(dt, yaw_rate, lat_accel, delta, speed)
+            if factor != self._factor:
+                self._retune(factor)
         obs = self.smo.step(dt, steer_angle, torque_applied)
         bank_angle = ekf[4] if ekf[5] else 0.0
         self.limiter.observe(dt, steer_angle, lat_accel, speed, bank_angle)

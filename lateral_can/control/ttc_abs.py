@@ -122,29 +122,36 @@ class ABSTracker:
         steer_model: SteerModel | None = None,
     ) -> None:
         self.params = params
-        c = vehicle.coefficients()
         c1, c2 = params.c1, params.c2
         self._c1, self._c3 = c1, params.c3
         self._k1 = 1.0 + c1 * c2
         self._c12 = c1 + c2
         self._g1, self._g2, self._g3 = 1.0 / params.l1, 1.0 / params.l2, 1.0 / params.l3
         self._l1_speed = params.l1_speed
+        self._kmax = params.kappa_max
+        self._dz2 = params.dead_zone * params.dead_zone
+        self._steer_model = steer_model
+        self._set_model(vehicle)
+        self._slip = ABS_SLIP_REFERENCES.index(params.slip_reference)
+        self._schedule = (params.schedule_from, params.schedule_to)
+        self._bias = (c1 / params.slip_integral_time, params.slip_integral_speed, params.slip_bias_max)
+        self._ff_estimate = params.ff_curvature == "estimate"
+        self.reset()
+
+    def _set_model(self, vehicle: VehicleParams) -> None:
+        """Everything the vehicle model gives: the nominal vartheta and p, their bounds, the design
+        model's steady state, the feedforward and beta_ss."""
+        c = vehicle.coefficients()
+        params = self.params
         self._sign_b2 = 1.0 if c.b2 > 0.0 else -1.0
         self.vartheta_nominal = c.a22
         self.p_nominal = 1.0 / c.b2
         lo, hi = params.factor_min, params.factor_max
         self._vt_lo, self._vt_hi = sorted((lo * c.a22, hi * c.a22))
         self._p_lo, self._p_hi = sorted((lo / c.b2, hi / c.b2))
-        self._kmax = params.kappa_max
-        self._dz2 = params.dead_zone * params.dead_zone
         self._design_gain = -c.a22 / c.b2
-        self._ff = Feedforward(params.feedforward, vehicle, self._design_gain, steer_model)
+        self._ff = Feedforward(params.feedforward, vehicle, self._design_gain, self._steer_model)
         self._ss = SteadyStateGains(vehicle)
-        self._slip = ABS_SLIP_REFERENCES.index(params.slip_reference)
-        self._schedule = (params.schedule_from, params.schedule_to)
-        self._bias = (c1 / params.slip_integral_time, params.slip_integral_speed, params.slip_bias_max)
-        self._ff_estimate = params.ff_curvature == "estimate"
-        self.reset()
 
     def reset(self, kappa_hat: float = 0.0, vartheta_hat: float | None = None, p_hat: float | None = None) -> None:
         """Estimates back to nominal (or to the given values, clipped to the bounds); output to 0."""
@@ -167,6 +174,14 @@ class ABSTracker:
         if not _isfinite(vt + p):
             raise ValueError(f"abs learned state must be finite, got vartheta_hat={vt!r}, p_hat={p!r}")
         self.reset(self.kappa_hat, vt, p)
+
+    def retune(self, vehicle: VehicleParams) -> None:
+        """A new vehicle model (estimation/stiffness.py): vartheta_hat and p_hat keep their ratio to
+        the nominal values (what they have learnt beyond the model), within the new bounds."""
+        vt, p = self.vartheta_hat / self.vartheta_nominal, self.p_hat / self.p_nominal
+        self._set_model(vehicle)
+        self.vartheta_hat = min(max(vt * self.vartheta_nominal, self._vt_lo), self._vt_hi)
+        self.p_hat = min(max(p * self.p_nominal, self._p_lo), self._p_hi)
 
     def slip_weight(self, v: float) -> float:
         """"scheduled": the weight of beta_ss(kappa_hat) in the heading reference at v (m/s, > 0), the

@@ -123,6 +123,14 @@ class LateralEkf:
         self._inv_mg = 1.0 / (vehicle.mass * G)
         self.reset()
 
+    def retune(self, vehicle: VehicleParams) -> None:
+        """A new bicycle model (estimation/stiffness.py), the state and P kept; the step
+        constants are rebuilt at the next step."""
+        self.vehicle = vehicle
+        self._c = vehicle.coefficients()
+        self._inv_mg = 1.0 / (vehicle.mass * G)
+        self._dt = -1.0
+
     def reset(self) -> None:
         """Initial state: x = 0, P = diag(p0); the next good sample sets psi' and v."""
         self.beta = 0.0

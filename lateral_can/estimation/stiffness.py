@@ -1,0 +1,116 @@
+"""Online cornering-stiffness factor of the controller's vehicle model (an option, off by default).
+
+A model off in mass, yaw inertia or tyre grip is, in the bicycle model (2.10), off in C/m and
+C/Iz; a heavier car on less grip (and its opposite) moves both by one factor x, the "stiffness
+factor" openpilot's paramsd learns against its bicycle model.  The steady state (5.34 corrected,
+with the bank: feedforward.SteadyStateGains) gives it from the sensors alone:
+
+    delta = L*r/v + K_us*a_y + c        (a_y the accelerometer's felt acceleration, so the bank
+                                         drops out; c a steering-angle offset)
+
+and K_us = (m/L)*(lr/Cf - lf/Cr) scales as 1/x when Cf and Cr do, so x = K_us(model)/K_us_hat.
+RLS (rls.py, forgetting 0.998) on low-passed r, a_y, delta and v, only in quasi-steady cornering
+(|a_y| >= min_lat_accel, |r'| <= max_yaw_accel, v >= min_speed).  Below about 0.5 m/s^2 the
+0.9 deg of steering-wheel angle the understeer takes is within the gear's friction and backlash
+and the estimate is unusable (docs/derivations/stiffness.md).  The factor handed to the chain is
+the estimate clipped to [factor_min, factor_max] and followed with time constant apply_time
+(a jump of the model is a jump of the loop gain), and moves in steps of at least `resolution`
+so that the blocks retune only when it matters.  Bad input leaves the state alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from ..control.feedforward import SteadyStateGains
+from ..models.vehicle import VehicleParams
+from ..numeric import FrozenParams
+from .rls import RecursiveLeastSquares, RlsParams
+
+_SCALE = 100.0      # regression on delta*100 and a_y*100 (K_us ~ 0.003 rad/(m/s^2) stays K_us)
+
+
+@dataclass(frozen=True)
+class StiffnessParams(FrozenParams):
+    enabled: bool = False           # the chain retunes the ABS TTC and the EKF from the factor
+    filter_time: float = 0.5        # s, first-order prefilter of r, a_y, delta and v
+    forgetting: float = 0.998       # RLS lambda (memory about 5 s of gated samples)
+    min_lat_accel: float = 0.5      # m/s^2, |a_y| below: no sample
+    max_yaw_accel: float = 0.02     # rad/s^2, |r'| above (prefiltered): no sample
+    min_speed: float = 5.0          # m/s
+    min_samples: int = 100          # gated samples before the factor leaves 1
+    factor_min: float = 0.5
+    factor_max: float = 2.0
+    apply_time: float = 3.0         # s, time constant of the applied factor
+    resolution: float = 0.002       # relative step of the applied factor
+
+    def __post_init__(self) -> None:
+        for name in ("filter_time", "min_lat_accel", "max_yaw_accel", "min_speed", "apply_time", "resolution"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"stiffness.{name} must be > 0, got {value!r}")
+        if not (math.isfinite(self.forgetting) and 0.9 < self.forgetting <= 1.0):
+            raise ValueError(f"stiffness.forgetting must be in (0.9, 1], got {self.forgetting!r}")
+        if not (isinstance(self.min_samples, int) and self.min_samples >= 1):
+            raise ValueError(f"stiffness.min_samples must be an integer >= 1, got {self.min_samples!r}")
+        if not (math.isfinite(self.factor_min) and 0.0 < self.factor_min <= 1.0):
+            raise ValueError(f"stiffness.factor_min must be in (0, 1], got {self.factor_min!r}")
+        if not (math.isfinite(self.factor_max) and self.factor_max >= 1.0):
+            raise ValueError(f"stiffness.factor_max must be finite and >= 1, got {self.factor_max!r}")
+
+
+def scaled(vehicle: VehicleParams, factor: float) -> VehicleParams:
+    """The model with both cornering stiffnesses times `factor` (C/m and C/Iz times factor)."""
+    return dataclasses.replace(vehicle, cf=vehicle.cf * factor, cr=vehicle.cr * factor)
+
+
+class StiffnessEstimator:
+    """step(dt, yaw_rate, lat_accel, delta, speed) -> the factor to apply (1 until it has learnt)."""
+
+    def __init__(self, params: StiffnessParams = StiffnessParams(), vehicle: VehicleParams = VehicleParams()) -> None:
+        self.params = params
+        self._k_model = SteadyStateGains(vehicle).d1
+        self._wheelbase = vehicle.wheelbase
+        if not self._k_model > 0.0:
+            raise ValueError("stiffness: the vehicle model must understeer (K_us > 0)")
+        self._rls = RecursiveLeastSquares(RlsParams(n=2, forgetting=params.forgetting, initial_covariance=100.0))
+        self.reset()
+
+    def reset(self) -> None:
+        self._rls.reset()
+        self._f: tuple[float, float, float, float] | None = None
+        self.samples = 0
+        self._smooth = 1.0
+        self.factor = 1.0
+
+    @property
+    def understeer(self) -> float:
+        """K_us_hat, rad/(m/s^2) at the road wheels (NaN before min_samples)."""
+        return self._rls.theta[0] if self.samples >= self.params.min_samples else math.nan
+
+    def step(self, dt: float, yaw_rate: float, lat_accel: float, delta: float, speed: float) -> float:
+        p = self.params
+        if not (dt > 0.0 and math.isfinite(dt + yaw_rate + lat_accel + delta + speed) and speed >= p.min_speed):
+            return self.factor
+        f = self._f
+        if f is None:
+            self._f = (yaw_rate, lat_accel, delta, speed)
+            return self.factor
+        a = dt / (p.filter_time + dt)
+        r = f[0] + a * (yaw_rate - f[0])
+        ay = f[1] + a * (lat_accel - f[1])
+        d = f[2] + a * (delta - f[2])
+        v = f[3] + a * (speed - f[3])
+        self._f = (r, ay, d, v)
+        if abs(ay) >= p.min_lat_accel and abs(r - f[0]) <= p.max_yaw_accel * dt:
+            if self._rls.step((ay * _SCALE, 1.0), (d - self._wheelbase * r / v) * _SCALE).valid:
+                self.samples += 1
+        k = self._rls.theta[0]
+        if self.samples >= p.min_samples and k > 0.0:
+            target = min(max(self._k_model / k, p.factor_min), p.factor_max)
+            self._smooth += min(dt / p.apply_time, 1.0) * (target - self._smooth)
+            if abs(self._smooth / self.factor - 1.0) >= p.resolution:
+                self.factor = self._smooth
+        return self.factor

@@ -1,0 +1,152 @@
+"""The online cornering-stiffness factor (estimation/stiffness.py) and the chain's retuning from it."""
+
+import math
+
+import numpy as np
+import pytest
+
+from lateral_can.chain import Chain, ChainInput, ChainParams, Mode
+from lateral_can.compare import build_cases, run_case
+from lateral_can.control.feedforward import SteadyStateGains
+from lateral_can.control.interfaces import TTCInput
+from lateral_can.control.ttc_abs import ABSParams, ABSTracker
+from lateral_can.estimation.ekf import LateralEkf
+from lateral_can.estimation.stiffness import StiffnessEstimator, StiffnessParams, scaled
+from lateral_can.models.vehicle import G, VehicleParams
+
+MODEL = VehicleParams()
+DT = 0.01
+
+
+def cornering(car, v=20.0, seconds=30.0, bank_deg=5.0, offset=0.001, seed=0):
+    """(yaw_rate, lat_accel, delta, v) of `car` in steady cornering at v on a bank, the felt lateral
+    acceleration swept between 0.6 and 2.6 m/s^2 (5.34 corrected: delta = L r/v + K_us a_y + offset),
+    with the sensors' noise."""
+    rng = np.random.default_rng(seed)
+    k_us, f = SteadyStateGains(car).d1, G * math.sin(math.radians(bank_deg))
+    for i in range(int(seconds / DT)):
+        a_y = 1.6 + 1.0 * math.sin(2 * math.pi * i * DT / 10.0)
+        r = (a_y + f) / v                      # v^2 kappa = a_y + f
+        delta = car.wheelbase * r / v + k_us * a_y + offset
+        yield r + rng.normal(0, 0.002), a_y + rng.normal(0, 0.05), delta, v
+
+
+@pytest.mark.parametrize("x", [0.6, 1.0, 1.6])
+def test_the_factor_of_a_car_whose_tyres_differ_from_the_model(x):
+    """A car with both cornering stiffnesses x times the model's, on a 5 deg bank, a 0.06 deg
+    steering offset: K_us_hat within 2 % of the car's after 30 s, the applied factor within 3 % of x."""
+    car = scaled(MODEL, x)
+    est = StiffnessEstimator(StiffnessParams(), MODEL)
+    factors = [est.step(DT, *sample) for sample in cornering(car)]
+    assert factors[50] == 1.0                                   # before min_samples: the model
+    assert est.understeer == pytest.approx(SteadyStateGains(car).d1, rel=0.02)
+    assert est.factor == pytest.approx(x, rel=0.03)
+
+
+def test_no_sample_below_the_gates_and_bad_input_changes_nothing():
+    car = scaled(MODEL, 1.6)
+    for params, samples in ((StiffnessParams(min_lat_accel=3.0), cornering(car)),   # a_y <= 2.6
+                            (StiffnessParams(), cornering(car, v=4.0))):            # below min_speed
+        est = StiffnessEstimator(params, MODEL)
+        assert all(est.step(DT, *s) == 1.0 for s in samples) and est.samples == 0
+        assert math.isnan(est.understeer)
+    est = StiffnessEstimator(StiffnessParams(), MODEL)
+    for s in cornering(car, seconds=5.0):
+        est.step(DT, *s)
+    state = (est.samples, est.factor, est.understeer)
+    for bad in ((math.nan, 1.0, 0.01, 20.0), (0.1, math.inf, 0.01, 20.0), (0.1, 1.0, 0.01, math.nan)):
+        assert est.step(DT, *bad) == state[1]
+    assert est.step(0.0, 0.1, 1.0, 0.01, 20.0) == state[1] and est.step(-DT, 0.1, 1.0, 0.01, 20.0) == state[1]
+    assert (est.samples, est.factor, est.understeer) == state
+    est.reset()
+    assert est.samples == 0 and est.factor == 1.0
+
+
+def test_yaw_acceleration_gate_keeps_transients_out():
+    """A slalom at 0.8 Hz (yaw rate +-0.2 rad/s): samples only near the peaks, where the prefiltered
+    yaw rate stands still (3.9 % of the ticks); without the gate 77.6 %."""
+    counts = []
+    for gate in (0.02, 1e9):
+        est = StiffnessEstimator(StiffnessParams(max_yaw_accel=gate), MODEL)
+        for i in range(3000):
+            r = 0.2 * math.sin(2 * math.pi * 0.8 * i * DT)
+            est.step(DT, r, 20.0 * r, 0.05 * r, 20.0)
+        counts.append(est.samples / 3000)
+    assert counts[0] < 0.05 and counts[1] > 0.7
+
+
+def test_the_applied_factor_follows_in_steps_with_its_time_constant():
+    """Once the estimate stands, the factor closes 63 % of its way in apply_time (3 s), in steps of
+    at least `resolution` (0.2 %)."""
+    car = scaled(MODEL, 1.6)
+    est = StiffnessEstimator(StiffnessParams(), MODEL)
+    factors = np.array([est.step(DT, *s) for s in cornering(car, seconds=60.0)])
+    changes = np.flatnonzero(np.diff(factors))
+    steps = factors[changes + 1] / factors[changes] - 1.0
+    assert len(changes) > 20 and np.all(np.abs(steps) >= 0.002)
+    start = changes[0] + 1                                       # it has learnt: the factor starts to move
+    k = start + int(3.0 / DT)
+    assert (factors[k] - 1.0) / (1.6 - 1.0) == pytest.approx(1.0 - math.exp(-1.0), abs=0.1)
+
+
+@pytest.mark.parametrize("key, value", [("filter_time", 0.0), ("min_lat_accel", math.nan), ("apply_time", -1.0),
+                                        ("forgetting", 0.5), ("min_samples", 0), ("factor_min", 1.5),
+                                        ("factor_max", 0.9), ("resolution", 0.0)])
+def test_params_are_checked(key, value):
+    with pytest.raises(ValueError, match=f"stiffness.{key}"):
+        StiffnessParams(**{key: value})
+
+
+def test_retuned_blocks_equal_blocks_built_on_the_new_model():
+    """ABSTracker.retune and LateralEkf.retune leave nothing of the old model behind: from reset,
+    every output is the one of the block built on the scaled model, to the bit."""
+    new = scaled(MODEL, 1.7)
+    abs_old, abs_new = ABSTracker(ABSParams(), MODEL), ABSTracker(ABSParams(), new)
+    abs_old.retune(new)
+    inp = TTCInput(0.05, 0.01, 0.003, 0.0, 20.0, 0.06, 0.004, 0.02, 0.1)
+    for _ in range(50):
+        assert abs_old.step(DT, inp) == abs_new.step(DT, inp)
+    ekf_old, ekf_new = LateralEkf(vehicle=MODEL), LateralEkf(vehicle=new)
+    ekf_old.step(DT, 0.06, 1.2, 20.0, 0.02)
+    ekf_old.reset()
+    ekf_old.retune(new)
+    for _ in range(50):
+        assert ekf_old.step(DT, 0.06, 1.2, 20.0, 0.02) == ekf_new.step(DT, 0.06, 1.2, 20.0, 0.02)
+
+
+def test_retune_keeps_what_the_abs_learnt_beyond_the_model():
+    tracker = ABSTracker(ABSParams(), MODEL)
+    tracker.reset(vartheta_hat=1.1 * tracker.vartheta_nominal, p_hat=0.9 * tracker.p_nominal)
+    tracker.retune(scaled(MODEL, 1.5))
+    c = scaled(MODEL, 1.5).coefficients()
+    assert tracker.p_nominal == pytest.approx(1.0 / c.b2) and tracker.vartheta_nominal == pytest.approx(c.a22)
+    assert tracker.p_hat / tracker.p_nominal == pytest.approx(0.9) and tracker.vartheta_hat / tracker.vartheta_nominal == pytest.approx(1.1)
+
+
+def test_the_chain_retunes_the_ekf_and_the_ttc_and_a_reset_restores_the_model():
+    """Off (the default) the chain has no stiffness block.  On, steady cornering of a car 1.6x as stiff
+    as the model moves the EKF's and the ABS's model to it; Chain.reset() goes back to the model."""
+    assert "stiffness" not in Chain().blocks()
+    chain = Chain(ChainParams(stiffness=StiffnessParams(enabled=True)))
+    p0 = chain.ttc.p_nominal
+    for r, a_y, delta, v in cornering(scaled(MODEL, 1.6), seconds=30.0, bank_deg=0.0):
+        chain.step(DT, ChainInput(r, a_y, v, delta * MODEL.steering_ratio, 0.0, mode=Mode.OFF))
+    x = chain.stiffness.factor
+    assert x == pytest.approx(1.6, rel=0.03)
+    assert chain.ekf.vehicle.cf == pytest.approx(MODEL.cf * x) and chain.ekf.vehicle.mass == MODEL.mass
+    assert chain.ttc.p_nominal == pytest.approx(p0 / x)
+    chain.reset()
+    assert chain.stiffness.factor == 1.0 and chain.ekf.vehicle == MODEL and chain.ttc.p_nominal == p0
+
+
+@pytest.mark.parametrize("scenario, perturbation, bound", [("ttc-ramp-0.003", "model+30", 1.5),
+                                                           ("ttc-sine-0.005", "model+30", 1.2)])
+def test_the_factor_takes_most_of_a_model_mismatch_at_20_m_s(scenario, perturbation, bound):
+    """`lateral-can compare` at 20 m/s, ABS + VG SMC: lateral RMS over the same case nominal without
+    the option 2.41 / 1.33x, with it (each against its own nominal) 1.37 / 1.03x (measured)."""
+    def rms(pert, sets):
+        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [20.0], [pert], overrides=sets)
+        return run_case(case)["lat_err_rms_m"]
+    on = ["stiffness.enabled=true"]
+    assert rms(perturbation, on) <= bound * rms("nominal", on)
+    assert rms(perturbation, []) > 1.3 * rms("nominal", [])
