@@ -36,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -169,12 +170,30 @@ class Chain:
 
     def blocks(self) -> dict[str, Any]:
         """The chain's blocks by attribute name."""
-        blocks = {"ekf": self.ekf, "smo": self.smo, "ttc": self.ttc, "sac": self.sac, "reference": self.reference,
-                  "angle_reference": self.angle_reference, "path": self.path, "limiter": self.limiter,
-                  "angle_limiter": self.angle_limiter, "merge": self.merge}
-        if self.stiffness is not None:
+        blocks: dict[str, Any] = {"ekf": self.ekf}
+        if self.stiffness is not None:      # ahead of the TTC: its learned state is on the retuned model
             blocks["stiffness"] = self.stiffness
+        blocks.update(smo=self.smo, ttc=self.ttc, sac=self.sac, reference=self.reference,
+                      angle_reference=self.angle_reference, path=self.path, limiter=self.limiter,
+                      angle_limiter=self.angle_limiter, merge=self.merge)
         return blocks
+
+    def load_learned_state(self, name: str, state: Mapping[str, float]) -> None:
+        """Load block `name`'s learned state; a stiffness factor retunes the EKF and the TTC at once,
+        so that the TTC's state, loaded after it (blocks() order), lands on the retuned model."""
+        getattr(self, name).load_learned_state(state)
+        if name == "stiffness":
+            self._follow_stiffness()
+
+    def replace_block(self, name: str, block: Any) -> None:
+        """Swap in a rebuilt block (a reload's new gains): on the model the chain has now (the
+        stiffness factor's), starting from the old block's learned state."""
+        old = getattr(self, name)
+        if self._factor != 1.0 and hasattr(block, "retune"):
+            block.retune(scaled(self.params.vehicle, self._factor))
+        if hasattr(old, "learned_state") and hasattr(block, "load_learned_state"):
+            block.load_learned_state(old.learned_state())
+        setattr(self, name, block)
 
     def reset(self) -> None:
         for block in self.blocks().values():
@@ -183,6 +202,10 @@ class Chain:
         self._mode = Mode.OFF
         if self._factor != 1.0:
             self._retune(1.0)
+
+    def _follow_stiffness(self) -> None:
+        if self.stiffness is not None and self.stiffness.factor != self._factor:
+            self._retune(self.stiffness.factor)
 
     def _retune(self, factor: float) -> None:
         """The EKF and the TTC on the model with its cornering stiffnesses times factor."""
@@ -199,9 +222,8 @@ class Chain:
         delta = steer_angle / ratio
         ekf = self.ekf.step(dt, yaw_rate, lat_accel, speed, delta)
         if self.stiffness is not None:
-            factor = self.stiffness.step(dt, yaw_rate, lat_accel, delta, speed)
-            if factor != self._factor:
-                self._retune(factor)
+            self.stiffness.step(dt, yaw_rate, lat_accel, delta, speed)
+            self._follow_stiffness()
         obs = self.smo.step(dt, steer_angle, torque_applied)
         bank_angle = ekf[4] if ekf[5] else 0.0
         self.limiter.observe(dt, steer_angle, lat_accel, speed, bank_angle)

@@ -18,7 +18,7 @@ the timed work), ``stopping`` when the loop ends and ``finish`` after the last f
   refused with a log line (it needs a restart).  Gains are applied between ticks while the
   controller is not engaged (no torque is being commanded, so nothing jumps); while it is
   engaged they wait for the disengagement.  The new blocks start from the learned state of
-  the old ones.
+  the old ones, on the model the chain has (Chain.replace_block: the stiffness factor's).
 - Learned state (lateral_can.persistence): loaded at start, saved every ``save_every`` s
   (snapshot in the loop, write in a worker thread) and at the end.
 """
@@ -241,10 +241,7 @@ class Lifecycle:
     def _apply(self, service: Service, new: ServiceConfig, candidate: Chain, live: list[str]) -> None:
         chain = service.chain
         for name in {key.partition(".")[0] for key in live}:
-            old_block, block = getattr(chain, name), getattr(candidate, name)
-            if hasattr(old_block, "learned_state") and hasattr(block, "load_learned_state"):
-                block.load_learned_state(old_block.learned_state())
-            setattr(chain, name, block)
+            chain.replace_block(name, getattr(candidate, name))
         chain.params = new.chain
         service.config = dataclasses.replace(service.config, chain=new.chain)
         log.info("SIGHUP: applied: %s", ", ".join(live))

@@ -13,6 +13,7 @@ from lateral_can.control.ttc_abs import ABSParams, ABSTracker
 from lateral_can.estimation.ekf import LateralEkf
 from lateral_can.estimation.stiffness import StiffnessEstimator, StiffnessParams, scaled
 from lateral_can.models.vehicle import G, VehicleParams
+from lateral_can.persistence import decode, encode, export_chain, import_chain
 
 MODEL = VehicleParams()
 DT = 0.01
@@ -137,6 +138,61 @@ def test_the_chain_retunes_the_ekf_and_the_ttc_and_a_reset_restores_the_model():
     assert chain.ttc.p_nominal == pytest.approx(p0 / x)
     chain.reset()
     assert chain.stiffness.factor == 1.0 and chain.ekf.vehicle == MODEL and chain.ttc.p_nominal == p0
+
+
+def test_the_factor_is_learned_state_and_holds_until_the_regression_has_its_own_samples():
+    est = StiffnessEstimator()
+    est.load_learned_state({"factor": 1.3})
+    assert est.learned_state() == {"factor": 1.3} and est.samples == 0
+    for r, a_y, delta, v in cornering(MODEL, seconds=0.9):       # < min_samples gated samples
+        assert est.step(DT, r, a_y, delta, v) == 1.3
+    for r, a_y, delta, v in cornering(MODEL, seconds=40.0):
+        est.step(DT, r, a_y, delta, v)
+    assert est.factor == pytest.approx(1.0, abs=0.03), "then the car's own factor"
+    est.load_learned_state({"factor": 9.0})
+    assert est.factor == 2.0 and est.samples == 0
+    for bad in (math.nan, math.inf, 0.0, -1.0):
+        with pytest.raises(ValueError, match="stiffness learned state must be a finite factor > 0"):
+            est.load_learned_state({"factor": bad})
+    assert est.factor == 2.0
+
+
+def stiff_chain() -> Chain:
+    return Chain(ChainParams(stiffness=StiffnessParams(enabled=True)))
+
+
+def test_a_saved_factor_retunes_the_chain_before_the_ttc_loads_its_state():
+    """The ABS's saved p_hat and vartheta_hat are on the retuned model: a restart gets them back
+    exactly, not clipped or rescaled by the nominal model's bounds."""
+    chain = stiff_chain()
+    chain.load_learned_state("stiffness", {"factor": 0.55})
+    assert chain.ekf.vehicle == scaled(MODEL, 0.55) and chain.ttc.p_nominal == pytest.approx(1.0 / scaled(MODEL, 0.55).coefficients().b2)
+    chain.ttc.reset(vartheta_hat=1.2 * chain.ttc.vartheta_nominal, p_hat=1.9 * chain.ttc.p_nominal)
+    saved = export_chain(chain)
+    assert list(saved["blocks"]) == ["stiffness", "ttc"]
+    fresh = stiff_chain()
+    loaded, notes = import_chain(fresh, decode(encode(saved)))
+    assert notes == [] and loaded == {"stiffness": {"factor": 0.55}, "ttc": chain.ttc.learned_state()}
+    assert (fresh.ttc.vartheta_hat, fresh.ttc.p_hat) == (chain.ttc.vartheta_hat, chain.ttc.p_hat)
+    assert fresh.ekf.vehicle == chain.ekf.vehicle and fresh.ttc.p_nominal == chain.ttc.p_nominal
+    off = Chain()                      # the option off: the factor is not loaded, the TTC clips to its bounds
+    loaded, notes = import_chain(off, decode(encode(saved)))
+    assert set(loaded) == {"ttc"} and off.ttc.p_hat == off.ttc._p_hi < chain.ttc.p_hat
+
+
+def test_a_reloaded_ttc_is_built_on_the_retuned_model_with_the_old_estimates():
+    chain = stiff_chain()
+    chain.load_learned_state("stiffness", {"factor": 1.4})
+    chain.ttc.reset(vartheta_hat=0.8 * chain.ttc.vartheta_nominal, p_hat=1.1 * chain.ttc.p_nominal)
+    old = chain.ttc
+    new = ABSTracker(ABSParams(c1=old.params.c1 * 0.9), MODEL)
+    chain.replace_block("ttc", new)
+    assert chain.ttc is new and new.p_nominal == old.p_nominal and new.vartheta_nominal == old.vartheta_nominal
+    assert (new.p_hat, new.vartheta_hat) == (old.p_hat, old.vartheta_hat)
+    inp = TTCInput(0.05, 0.01, 0.003, 0.0, 20.0, 0.06, 0.004, 0.02, 0.1)
+    twin = ABSTracker(ABSParams(c1=old.params.c1 * 0.9), scaled(MODEL, 1.4))
+    twin.load_learned_state(old.learned_state())
+    assert new.step(DT, inp) == twin.step(DT, inp)
 
 
 @pytest.mark.parametrize("scenario, perturbation, bound", [("ttc-ramp-0.003", "model+30", 1.5),

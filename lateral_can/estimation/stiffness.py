@@ -16,12 +16,16 @@ and the estimate is unusable (docs/derivations/stiffness.md).  The factor handed
 the estimate clipped to [factor_min, factor_max] and followed with time constant apply_time
 (a jump of the model is a jump of the loop gain), and moves in steps of at least `resolution`
 so that the blocks retune only when it matters.  Bad input leaves the state alone.
+
+The applied factor is learned state (persistence.py): a restart starts from it, and the
+regression starts afresh, the factor held until it has min_samples of its own.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from ..control.feedforward import SteadyStateGains
@@ -89,6 +93,18 @@ class StiffnessEstimator:
     def understeer(self) -> float:
         """K_us_hat, rad/(m/s^2) at the road wheels (NaN before min_samples)."""
         return self._rls.theta[0] if self.samples >= self.params.min_samples else math.nan
+
+    def learned_state(self) -> dict[str, float]:
+        """The applied factor (the regression's samples are the last drive's, not learned state)."""
+        return {"factor": self.factor}
+
+    def load_learned_state(self, state: Mapping[str, float]) -> None:
+        """Start from an earlier factor, clipped to [factor_min, factor_max]."""
+        x = float(state["factor"])
+        if not (math.isfinite(x) and x > 0.0):
+            raise ValueError(f"stiffness learned state must be a finite factor > 0, got factor={x!r}")
+        self.reset()
+        self.factor = self._smooth = min(max(x, self.params.factor_min), self.params.factor_max)
 
     def step(self, dt: float, yaw_rate: float, lat_accel: float, delta: float, speed: float) -> float:
         p = self.params
