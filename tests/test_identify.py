@@ -4,6 +4,7 @@ gain from an emulated drive, against the emulator's own parameters; the hoist; t
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 
 import numpy as np
@@ -162,7 +163,8 @@ def test_cli_identify_writes_a_file_sim_runs_with(sweep, drive, tmp_path):
     r = CliRunner().invoke(main, ["identify", str(sweep), str(drive[0]), "-o", str(out)])
     assert r.exit_code == 0, r.output
     assert "sweep.log: hoist sweep, J = 0.047221 kg m^2" in r.output
-    assert "drive.log: drive, 1 speed bin(s), effective steering ratio 15.693" in r.output
+    ratio = re.search(r"drive\.log: drive, 1 speed bin\(s\), effective steering ratio (\d+\.\d{3})\b", r.output)
+    assert ratio and float(ratio[1]) == pytest.approx(15.69, abs=0.02), r.output     # the closed-loop drive's
     data = tomllib.loads(out.read_text())
     assert data["eps"]["damping"] == pytest.approx(3.77, rel=0.01)
     r = CliRunner().invoke(main, ["sim", "-s", "sac-step-30", "--config", str(out)])

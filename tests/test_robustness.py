@@ -29,8 +29,23 @@ def nominal():
 
 @pytest.mark.parametrize("scenario, speed, perturbation", CASES)
 def test_model_mismatch_stays_on_the_path(nominal, scenario, speed, perturbation):
-    """Measured: 0.037, 0.027, 0.039, 0.0030 and 0.0084 m against nominal 0.017 (30 m/s), 0.0024 and
-    0.0067 m (10 m/s): within 3x of nominal and 6 cm, engaged throughout."""
+    """Measured: 0.044, 0.034, 0.049, 0.0030 and 0.0088 m against nominal 0.018 (30 m/s), 0.0024 and
+    0.0068 m (10 m/s): within 3x of nominal and 6 cm, engaged throughout."""
     r, n = row(scenario, speed, perturbation), nominal[(scenario, speed)]
     assert "disengaged_s" not in r["failed"]
     assert r["lat_err_rms_m"] <= min(3.0 * n["lat_err_rms_m"], 0.06), (r["lat_err_rms_m"], n["lat_err_rms_m"])
+
+
+SLOW_EPS = ["ttc.l2=1e5", "ttc.l3=1e5", "ttc.leakage=0.01"]    # ttc.md section 13: the option
+
+
+@pytest.mark.parametrize("scenario", ["ttc-ramp-0.003", "ttc-sine-0.005"])
+def test_the_slow_eps_option_keeps_a_60_ms_late_eps_on_the_path(scenario):
+    """10 m/s, the car's EPS 60 ms later than the model's: the default laws drift into a cycle
+    (measured 0.43 / 0.93 m lateral RMS), the slower laws with their smaller leak hold 0.063 /
+    0.065 m."""
+    def rms(sets):
+        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [10.0], ["delay+60"], overrides=sets)
+        return run_case(case)["lat_err_rms_m"]
+    assert rms([]) > 0.3
+    assert rms(SLOW_EPS) < 0.1

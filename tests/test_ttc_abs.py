@@ -10,6 +10,8 @@ import timeit
 import pytest
 from test_ttc_bs import CO, VP, inside, lateral_errors, never_increases, ramp, rk4, simulate_full, sine
 
+from lateral_can import sim
+from lateral_can.compare import build_cases
 from lateral_can.control.feedforward import SteadyStateGains
 from lateral_can.control.interfaces import TTCInput
 from lateral_can.control.ttc_abs import SEED_PARAMS, ABSParams, ABSTracker
@@ -257,7 +259,7 @@ def test_scheduled_slip_reference_blends_measured_below_10_m_s():
 def test_slip_bias_integral_removes_the_steady_offset_of_a_wrong_model(plant_change):
     """Full linear model, 50 ms actuator lag, 20 m/s, the car's tyres (and mass) off the controller's model:
     beta_ss(kappa_hat) is wrong, and without the integral e_y settles 1.0 / 2.0 cm off (section 12's steady
-    state x1 = -v (beta - beta_ref)/c1); with it 2e-5 / 4e-5 m after 30 s, b_hat -0.11 / -0.21 deg."""
+    state x1 = -v (beta - beta_ref)/c1); with it 2e-5 / 1.2e-4 m after 30 s, b_hat -0.11 / -0.21 deg."""
     plant = dataclasses.replace(VP, **{k: getattr(VP, k) * f for k, f in plant_change.items()})
     late = {}
     for time_constant in (OFF, 5.0):
@@ -265,7 +267,7 @@ def test_slip_bias_integral_removes_the_steady_offset_of_a_wrong_model(plant_cha
         rows = simulate_full(ctrl, ramp, 20.0, duration=40.0, plant=plant, lag=0.05)
         late[time_constant] = max(abs(r[1]) for r in rows if r[0] >= 30.0)
         assert (ctrl.slip_bias == 0.0) == (time_constant == OFF)
-    assert late[OFF] >= 0.009 and late[5.0] <= 1e-4, late
+    assert late[OFF] >= 0.009 and late[5.0] <= 2e-4, late
     assert -0.3 < math.degrees(ctrl.slip_bias) < -0.05
 
 
@@ -319,3 +321,16 @@ def test_step_cost():
     median_us = sorted(runs)[3] / 2000 * 1e6
     print(f"ABSTracker.step median {median_us:.2f} us")
     assert median_us < 20.0  # target 5 us on the reference machine; loose bound against CI noise
+
+
+@pytest.mark.parametrize("scenario", ["ttc-ramp-0.003", "ttc-sine-0.005"])
+def test_a_long_drive_on_a_wrong_model_does_not_drift_into_a_limit_cycle(scenario):
+    """Two minutes at 10 m/s, the controller's model 30 % off (compare's `model+30`), ABS + VG SMC on
+    the emulated car: without the leakage p_hat creeps up on the EPS lag (1.06x nominal after 30 s)
+    until the cascade cycles, 5.9 / 12.1 m off the path; with it the error stays within 1.7 / 1.9 cm
+    (measured; ttc.md section 14)."""
+    def worst(leakage: float) -> float:
+        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [10.0], ["model+30"], overrides=[f"ttc.leakage={leakage}"])
+        return sim.run(dict(case.spec, duration=120.0), case.sim_config()).metrics["lat_err_max_m"]
+    assert worst(0.0) > 1.0
+    assert worst(ABSParams().leakage) < 0.03

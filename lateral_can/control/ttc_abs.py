@@ -19,7 +19,10 @@ in step 3), with the signs worked out again (the seed's follow its wrong x2' = x
 so that V3 = (z1^2 + z2^2 + z3^2)/2 + l1*th1~^2/2 + l2*vartheta~^2/2 + l3*|b2|*p~^2/2
 has V3' = -c1*z1^2 - c2*z2^2 - c3*z3^2 (v and kappa constant).  Added against drift
 (erratum 5): projection of each estimate onto bounds, a dead zone on |z|, and
-``adapt=False`` freezes all three.  theta1_hat' in ubar is the rate actually applied
+``adapt=False`` freezes all three.  Against the drift of vartheta_hat and p_hat on the EPS's
+unmodelled lag (p_hat creeps up until the cascade cycles: a 2-minute drive at 10 m/s on a model
+30 % off ends 12 m off the path), sigma-modification towards the nominal values:
+vartheta_hat' -= leakage*(vartheta_hat - vartheta_n), p_hat' -= leakage*(p_hat - p_n) (ttc.md s. 14).  theta1_hat' in ubar is the rate actually applied
 (after projection, dead zone and ``adapt``): it is the true derivative of alpha2.
 
 The feedforward replaces the *nominal* design model's steady state -a22_n*kappa/b2_n,
@@ -75,6 +78,7 @@ class ABSParams(FrozenParams):
     factor_max: float = 1.2     #   [factor_min, factor_max] * nominal (1.4 lets p_hat run high enough on
                                 #   the compliant gear to destabilise the cascade at 9 m/s, ttc.md s. 8)
     dead_zone: float = 1e-3     # no adaptation while sqrt(z1^2 + z2^2 + z3^2) <= dead_zone
+    leakage: float = 0.05       # 1/s, sigma-modification of the vartheta and p laws towards nominal (s. 14)
     feedforward: str = "steady_state"
     ff_curvature: str = "estimate"       # curvature for feedforward and beta_ss: "estimate" or "measured"
     slip_reference: str = "scheduled"   # "none", "steady_state", "measured" (as in BSParams), "scheduled"
@@ -102,13 +106,15 @@ class ABSParams(FrozenParams):
                 raise ValueError(f"abs.{name} must be > 0, got {value!r}")
         if not (_isfinite(self.factor_max) and 0.0 < self.factor_min <= 1.0 <= self.factor_max):
             raise ValueError("abs.factor_max must be finite with factor_min <= 1 <= factor_max")
-        if not (_isfinite(self.dead_zone) and self.dead_zone >= 0.0):
-            raise ValueError(f"abs.dead_zone must be >= 0, got {self.dead_zone!r}")
+        for name in ("dead_zone", "leakage"):
+            value = getattr(self, name)
+            if not (_isfinite(value) and value >= 0.0):
+                raise ValueError(f"abs.{name} must be >= 0, got {value!r}")
         if self.ff_curvature not in ("estimate", "measured"):
             raise ValueError(f"abs.ff_curvature must be 'estimate' or 'measured', got {self.ff_curvature!r}")
 
 
-SEED_PARAMS = ABSParams(c1=20.0, c2=20.0, c3=5.0, l1=10.0, l2=1.0, l3=1.0, factor_min=0.5, factor_max=2.0)
+SEED_PARAMS = ABSParams(c1=20.0, c2=20.0, c3=5.0, l1=10.0, l2=1.0, l3=1.0, factor_min=0.5, factor_max=2.0, leakage=0.0)
 """The seed's 5.3.2 gains: fine with an ideal actuator, unstable behind a 50 ms steering lag."""
 
 
@@ -130,6 +136,7 @@ class ABSTracker:
         self._l1_speed = params.l1_speed
         self._kmax = params.kappa_max
         self._dz2 = params.dead_zone * params.dead_zone
+        self._sigma = params.leakage
         self._steer_model = steer_model
         self._set_model(vehicle)
         self._slip = ABS_SLIP_REFERENCES.index(params.slip_reference)
@@ -231,8 +238,9 @@ class ABSTracker:
         ubar = -z2 - c3 * z3 - vth * phi - k1 * x2 - c12 * (x3 + theta1_hat) - q * kappa_hat_rate
         delta = -ph * ubar / v
         if adapting:
-            vt_new = vth + dt * self._g2 * phi * z3
-            p_new = ph - dt * self._g3 * self._sign_b2 * ubar * z3
+            sigma = self._sigma
+            vt_new = vth + dt * (self._g2 * phi * z3 - sigma * (vth - self.vartheta_nominal))
+            p_new = ph - dt * (self._g3 * self._sign_b2 * ubar * z3 + sigma * (ph - self.p_nominal))
             self.kappa_hat = k_new
             self.vartheta_hat = self._vt_lo if vt_new < self._vt_lo else (self._vt_hi if vt_new > self._vt_hi else vt_new)
             self.p_hat = self._p_lo if p_new < self._p_lo else (self._p_hi if p_new > self._p_hi else p_new)
