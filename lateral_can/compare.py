@@ -1,6 +1,7 @@
 """Controller comparison sweeps: scenarios x controllers x speeds x perturbations.
 
-A case is one deterministic `sim.run`: a scenario (its speed profile replaced by a constant
+A case is one deterministic `sim.run` (or `drives` of them in a row, each from the learned state
+the one before left): a scenario (its speed profile replaced by a constant
 speed, optionally cut to a shorter duration), a controller pair (every TTC with every SAC in
 cascade scenarios; the SAC alone in angle scenarios), a perturbation (lateral_can.perturb)
 and a seed derived from the scenario part of the case's name, `scenario@speed` (`case_seed`:
@@ -40,7 +41,7 @@ from .sim import SimConfig, SimResult, run
 DEG = 180.0 / math.pi
 DEFAULT_SPEEDS = (10.0, 20.0, 30.0)
 # One row per case: what was run, then the figures, then the pass verdict and the wall time.
-ID_KEYS = ("case", "scenario", "mode", "speed_mps", "ttc", "sac", "perturbation", "seed")
+ID_KEYS = ("case", "scenario", "mode", "speed_mps", "ttc", "sac", "perturbation", "seed", "drives")
 FIGURE_KEYS = ("lat_err_rms_m", "lat_err_max_m", "heading_err_rms_deg", "steer_err_rms_deg", "torque_tv_nm_per_s",
                "peak_lat_accel_mps2", "peak_lat_jerk_mps3")
 DEMAND_KEYS = ("road_lat_accel_mps2", "road_lat_jerk_mps3", "within_limits")
@@ -61,6 +62,7 @@ class Case:
     safety: SafetyParams
     emulator: EmulatorParams
     dt: float
+    drives: int = 1           # runs in a row, each from the last one's learned state; the row is the last's
 
     @property
     def name(self) -> str:
@@ -122,12 +124,18 @@ def _choose(kind: str, asked: Iterable[str], known: Sequence[str], every: Sequen
 def build_cases(scenario_names: Iterable[str] = ("all",), ttcs: Iterable[str] = ("all",),
                 sacs: Iterable[str] = ("all",), speeds: Iterable[float] = DEFAULT_SPEEDS,
                 perturbations: Iterable[str] = ("nominal",), duration: float | None = None,
-                config_path: str | os.PathLike | None = None, overrides: Sequence[str] = ()) -> list[Case]:
+                config_path: str | os.PathLike | None = None, overrides: Sequence[str] = (),
+                drives: int = 1) -> list[Case]:
     """Every case of the sweep, in the order scenario, speed, TTC, SAC, perturbation.
 
     Scenarios are the nominal shipped ones (`all`: steering_scenarios()).  The configuration
     is checked key by key (config.load_config), not by building a chain per case (an LQR
-    chain takes 1.7 s to build).  ValueError names an unknown name or a bad parameter."""
+    chain takes 1.7 s to build).  `drives` > 1: each case is that many runs of its scenario in
+    a row, each starting from the learned state the one before left (what restarting the
+    service between drives does; the same road and noise each time).  ValueError names an
+    unknown name or a bad parameter."""
+    if not (isinstance(drives, int) and drives >= 1):
+        raise ValueError(f"drives must be an integer >= 1, got {drives!r}")
     names = _choose("scenario", scenario_names, scenarios.names(), steering_scenarios())
     ttc_names = _choose("ttc", ttcs, list(TTCS))
     sac_names = _choose("sac", sacs, list(SACS))
@@ -151,7 +159,7 @@ def build_cases(scenario_names: Iterable[str] = ("all",), ttcs: Iterable[str] = 
                 for pert in pert_names:
                     run_spec, cfg = perturb.apply(pert, base, configs[ttc, sac])
                     out.append(Case(scenario, mode, speed, ttc, sac, pert, run_spec, cfg.chain, cfg.safety,
-                                    cfg.emulator, cfg.dt))
+                                    cfg.emulator, cfg.dt, drives))
     return out
 
 
@@ -218,13 +226,16 @@ def within_limits(case: Case, demand: tuple[float, float]) -> bool:
 def run_case(case: Case) -> Row:
     """One case to its row (deterministic but for wall_s)."""
     t0 = time.perf_counter()
-    result = run(case.spec, case.sim_config())
+    config, learned = case.sim_config(), None
+    for _ in range(case.drives):
+        result = run(case.spec, config, learned)
+        learned = result.learned
     wall = time.perf_counter() - t0
     failed = [k for k, bound in result.scenario.criteria.items() if not (result.metrics.get(k, math.nan) <= bound)]
     demand = road_demand(case.spec, case.dt)
     return {"case": case.name, "scenario": case.scenario, "mode": case.mode,
             "speed_mps": case.speed, "ttc": case.ttc, "sac": case.sac,
-            "perturbation": case.perturbation, "seed": case.seed, **figures(result),
+            "perturbation": case.perturbation, "seed": case.seed, "drives": case.drives, **figures(result),
             "road_lat_accel_mps2": demand[0], "road_lat_jerk_mps3": demand[1],
             "within_limits": within_limits(case, demand),
             "passed": not failed, "failed": " ".join(failed), "wall_s": wall}

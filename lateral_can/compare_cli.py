@@ -55,6 +55,9 @@ def _list() -> None:
 @click.option("--perturbations", "-p", "perturbation_names", multiple=True, default=("nominal",),
               show_default=True, metavar="NAMES", help="Perturbations (see --list), or all.")
 @click.option("--duration", type=float, help="Cut every scenario to at most this many seconds.")
+@click.option("--drives", type=int, default=1, show_default=True,
+              help="Drive each case this many times in a row, each from the learned state the one before "
+                   "left (as restarts of the service); the row is the last drive's.")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Service configuration TOML applied to every case (over the scenario's settings).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override one parameter in every case.")
@@ -65,8 +68,8 @@ def _list() -> None:
 @click.option("--scheduler", metavar="ADDRESS", help="An existing Dask scheduler, e.g. tcp://10.0.0.5:8786.")
 @click.option("--workers", type=click.IntRange(min=1), help="LocalCluster worker processes (default: every core).")
 @click.option("--list", "list_only", is_flag=True, help="List what can be swept and exit.")
-def compare(scenario_names, ttcs, sacs, speed_values, perturbation_names, duration, config_path, overrides, out_dir,
-            no_plot, serial, scheduler, workers, list_only) -> None:
+def compare(scenario_names, ttcs, sacs, speed_values, perturbation_names, duration, drives, config_path, overrides,
+            out_dir, no_plot, serial, scheduler, workers, list_only) -> None:
     """Run a sweep in parallel (Dask distributed: a LocalCluster on all cores by default) and
     write the table (CSV, Markdown) and plots.  Every case is deterministic (its seed comes
     from its name), so the results are the same serially, locally or on a cluster."""
@@ -81,7 +84,7 @@ def compare(scenario_names, ttcs, sacs, speed_values, perturbation_names, durati
         raise click.UsageError("--workers sizes the LocalCluster; a --scheduler's cluster has its own workers")
     try:
         cases = build_cases(_names(scenario_names), _names(ttcs), _names(sacs), _speeds(speed_values),
-                            _names(perturbation_names), duration, config_path, overrides)
+                            _names(perturbation_names), duration, config_path, overrides, drives)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     where = "serial" if serial else (f"Dask scheduler {scheduler}" if scheduler else

@@ -59,7 +59,7 @@ def read_csv(path: Path) -> list[Row]:
             row: Row = dict(rec)
             for k in (*FIGURE_KEYS, *DEMAND_KEYS[:2], "speed_mps", "wall_s"):
                 row[k] = float(rec[k])
-            row["seed"] = int(rec["seed"])
+            row["seed"], row["drives"] = int(rec["seed"]), int(rec["drives"])
             row["passed"] = rec["passed"] == "True"
             row["within_limits"] = rec["within_limits"] == "True"
             out.append(row)
@@ -118,7 +118,10 @@ def markdown(rows: Sequence[Row], title: str = "Controller comparison", cases: b
     perts = list(dict.fromkeys(r["perturbation"] for r in rows if r["perturbation"] != NOMINAL))
     beyond = sorted({f"{r['scenario']} at {r['speed_mps']:g} m/s ({r['road_lat_accel_mps2']:.2g} m/s², "
                      f"{r['road_lat_jerk_mps3']:.2g} m/s³)" for r in rows if not r["within_limits"]})
-    parts = [f"# {title}", "", f"{len(rows)} cases.", ""]
+    drives = sorted({r["drives"] for r in rows})
+    each = "" if drives == [1] else (f" Each case is {'/'.join(map(str, drives))} drives in a row, each from the "
+                                     "learned state the one before left; the figures are the last drive's.")
+    parts = [f"# {title}", "", f"{len(rows)} cases.{each}", ""]
     if beyond:
         parts += [f"Beyond the lateral limits (the path's felt acceleration or its rate; these cases are in "
                   f"the table of cases, not in the summaries): {'; '.join(beyond)}.", ""]

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from operator import itemgetter
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -28,6 +28,7 @@ from .can.signal_map import REFERENCE_MAP as DEFAULT_MAP
 from .can.signal_map import SignalMap, load_interface
 from .chain import ChainParams
 from .controller import Controller
+from .persistence import export_chain, import_chain
 from .safety.supervisor import SafetyParams
 from .scenarios import Scenario
 
@@ -55,6 +56,7 @@ class SimResult(NamedTuple):
     scenario: Scenario
     trace: dict[str, np.ndarray]
     metrics: dict[str, float]
+    learned: Mapping[str, Any] | None = None    # the chain's learned state at the end (persistence.export_chain)
 
 
 _TRACE = ("t", "v", "kappa", "bank", "e_y", "e_psi", "beta", "yaw_rate", "theta", "theta_des", "torque",
@@ -108,13 +110,17 @@ class Recorder:
         return SimResult(scenario, trace, metrics)
 
 
-def run(spec: Mapping, config: SimConfig = SimConfig()) -> SimResult:
-    """Run one scenario (a spec as hil.scenario.load returns it)."""
+def run(spec: Mapping, config: SimConfig = SimConfig(), learned: Mapping[str, Any] | None = None) -> SimResult:
+    """Run one scenario (a spec as hil.scenario.load returns it), the chain starting from
+    `learned` (an earlier run's `SimResult.learned`, loaded as a restart of the service loads its
+    state file; None: the nominal model)."""
     scenario = Scenario.from_spec(spec)
     _, smap = load_interface(config.signal_map)     # parsed once: the DBC takes about 15 ms
     store = role_store(smap)
     emu = Emulator(spec, config.emulator, seed=config.seed, roles=config.roles, store=store)
     controller = Controller(store, config.chain, config.safety, smap)
+    if learned is not None:
+        import_chain(controller.chain, learned)
     rec = Recorder()
     dt, step, tick, add, clock = config.dt, emu.step, controller.step, rec.add, time.perf_counter
     torque, active, sent_at = 0.0, False, -math.inf
@@ -126,7 +132,7 @@ def run(spec: Mapping, config: SimConfig = SimConfig()) -> SimResult:
         work = clock() - t0
         torque, active, sent_at = safety[0], safety[1], t     # as the service sends it
         add(t, truth, out, work, torque)
-    return rec.result(scenario, dt)
+    return rec.result(scenario, dt)._replace(learned=export_chain(controller.chain))
 
 
 def metrics_from_car_log(spec: Mapping, log: list[tuple], dt: float = 0.01) -> dict[str, float]:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from lateral_can import compare, compare_report, perturb, scenarios
+from lateral_can import compare, compare_report, perturb, scenarios, sim
 from lateral_can.chain import SACS, TTCS
 from lateral_can.cli import main
 from lateral_can.sim import SimConfig
@@ -178,6 +178,25 @@ def test_serial_runs_repeat_and_dask_gives_the_same_rows(serial_rows):
     assert not compare.same_rows(changed, serial_rows)
 
 
+def test_a_case_of_two_drives_is_the_second_run_from_the_first_one_s_learned_state(tmp_path):
+    """The ABS TTC and the ABS SAC learn; the second drive starts where the first ended (as a
+    service restarted between drives loads its state file) and its figures are the row's."""
+    (once,) = compare.build_cases([RAMP], ["abs"], ["abs"], [20.0], ["model+30"], duration=4.0)
+    (twice,) = compare.build_cases([RAMP], ["abs"], ["abs"], [20.0], ["model+30"], duration=4.0, drives=2)
+    first = sim.run(once.spec, once.sim_config())
+    assert set(first.learned["blocks"]) == {"ttc", "sac"}
+    second = sim.run(once.spec, once.sim_config(), first.learned)
+    row = compare.run_case(twice)
+    assert row["drives"] == 2 and row["lat_err_rms_m"] == second.metrics["lat_err_rms_m"]
+    assert row["lat_err_rms_m"] != compare.run_case(once)["lat_err_rms_m"], "the learned state changed the drive"
+    assert row["case"] == compare.run_case(once)["case"] and row["seed"] == once.seed
+    files = compare_report.write_all([row], tmp_path, plot=False)
+    assert compare_report.read_csv(files[0])[0]["drives"] == 2
+    assert "Each case is 2 drives in a row" in files[1].read_text()
+    with pytest.raises(ValueError, match="drives must be an integer >= 1"):
+        compare.build_cases([RAMP], ["abs"], ["abs"], [20.0], drives=0)
+
+
 def test_lateral_acceleration_and_jerk_from_the_trace():
     t = np.arange(0.0, 2.0, 0.01)
     tr = {"t": t, "v": np.full_like(t, 10.0), "beta": 0.002 * t, "yaw_rate": 0.01 * t}
@@ -239,6 +258,7 @@ def test_summaries_leave_out_paths_beyond_the_lateral_limits():
     (["--sac", "lqr"], "unknown sac 'lqr'"), (["-p", "wind"], "unknown perturbation 'wind'"),
     (["--speeds", "fast"], "'fast' is not a speed"), (["--speeds", "-3"], "speed must be a positive"),
     (["--serial", "--workers", "2"], "--serial runs in this process"), (["--duration", "0"], "duration must be"),
+    (["--drives", "0"], "drives must be an integer >= 1"),
 ])
 def test_compare_refuses_bad_input_with_exit_2(args, message):
     r = CliRunner().invoke(main, ["compare", *args])
