@@ -195,11 +195,11 @@ def test_a_reloaded_ttc_is_built_on_the_retuned_model_with_the_old_estimates():
     assert new.step(DT, inp) == twin.step(DT, inp)
 
 
-@pytest.mark.parametrize("scenario, perturbation, bound", [("ttc-ramp-0.003", "model+30", 1.5),
-                                                           ("ttc-sine-0.005", "model+30", 1.2)])
+@pytest.mark.parametrize("scenario, perturbation, bound", [("ttc-ramp-0.003", "model+30", 1.4),
+                                                           ("ttc-sine-0.005", "model-30", 1.3)])
 def test_the_factor_takes_most_of_a_model_mismatch_at_20_m_s(scenario, perturbation, bound):
     """`lateral-can compare` at 20 m/s, ABS + VG SMC: lateral RMS over the same case nominal without
-    the option 2.41 / 1.33x, with it (each against its own nominal) 1.37 / 1.03x (measured)."""
+    the option 2.40 / 1.60x, with it (each against its own nominal) 1.28 / 1.21x (measured)."""
     def rms(pert, sets):
         (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [20.0], [pert], overrides=sets)
         return run_case(case)["lat_err_rms_m"]

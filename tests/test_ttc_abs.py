@@ -11,14 +11,16 @@ import pytest
 from test_ttc_bs import CO, VP, inside, lateral_errors, never_increases, ramp, rk4, simulate_full, sine
 
 from lateral_can import sim
+from lateral_can.chain import Chain
 from lateral_can.compare import build_cases
 from lateral_can.control.feedforward import SteadyStateGains
 from lateral_can.control.interfaces import TTCInput
 from lateral_can.control.ttc_abs import SEED_PARAMS, ABSParams, ABSTracker
 
+_RAMP = "ttc-ramp-0.003"
 OFF = math.inf                  # the slip-bias integral off: the design's laws alone (ttc.md section 12)
 DESIGN = ABSParams(feedforward="none", slip_reference="none", dead_zone=0.0, factor_min=0.5, factor_max=2.0,
-                   slip_integral_time=OFF)
+                   slip_integral_time=OFF, leakage=0.0)     # the derived laws (5.39-5.68), no robustness terms
 # The Lyapunov property holds for any positive gains; these faster ones (the previous defaults)
 # make z converge within the short test horizon.  The defaults are checked separately.
 FAST = dataclasses.replace(DESIGN, c1=10.0, c2=10.0, c3=5.0, l1=50.0)
@@ -87,6 +89,16 @@ def test_lyapunov_with_parameter_errors_default_gains(vt_f, b2_f, ratio):
     rows = simulate_design_abs(DESIGN, lambda t: (0.003, 0.0), 20.0, 10.0, vt_f * CO.a22, b2_f * CO.b2)
     assert never_increases(rows)
     assert znorm(rows[-1]) <= ratio * znorm(rows[0])
+
+
+def test_the_leak_trades_convergence_for_a_bounded_bias():
+    """With the default leak (section 14) the estimates stay near nominal, so with a22 30 % high
+    and b2 30 % low z does not go to zero: it settles at 2.1 % of its start in 10 s (measured),
+    against below 1.5 % without the leak."""
+    leaky = dataclasses.replace(DESIGN, leakage=ABSParams().leakage)
+    rows = simulate_design_abs(leaky, lambda t: (0.003, 0.0), 20.0, 10.0, 1.3 * CO.a22, 0.7 * CO.b2)
+    tail = [znorm(r) / znorm(rows[0]) for r in rows if r[0] >= 8.0]
+    assert 0.015 < min(tail) and max(tail) <= 0.03
 
 
 def znorm(row):
@@ -258,8 +270,8 @@ def test_scheduled_slip_reference_blends_measured_below_10_m_s():
 @pytest.mark.parametrize("plant_change", [dict(cf=0.7, cr=0.7), dict(mass=1.3, yaw_inertia=1.3, cf=0.7, cr=0.7)])
 def test_slip_bias_integral_removes_the_steady_offset_of_a_wrong_model(plant_change):
     """Full linear model, 50 ms actuator lag, 20 m/s, the car's tyres (and mass) off the controller's model:
-    beta_ss(kappa_hat) is wrong, and without the integral e_y settles 1.0 / 2.0 cm off (section 12's steady
-    state x1 = -v (beta - beta_ref)/c1); with it 2e-5 / 1.2e-4 m after 30 s, b_hat -0.11 / -0.21 deg."""
+    beta_ss(kappa_hat) is wrong, and without the integral e_y settles 0.86 / 1.7 cm off (section 12's steady
+    state x1 = -v (beta - beta_ref)/c1); with it 2.6e-5 / 2.9e-5 m after 30 s, b_hat -0.11 / -0.21 deg."""
     plant = dataclasses.replace(VP, **{k: getattr(VP, k) * f for k, f in plant_change.items()})
     late = {}
     for time_constant in (OFF, 5.0):
@@ -267,7 +279,7 @@ def test_slip_bias_integral_removes_the_steady_offset_of_a_wrong_model(plant_cha
         rows = simulate_full(ctrl, ramp, 20.0, duration=40.0, plant=plant, lag=0.05)
         late[time_constant] = max(abs(r[1]) for r in rows if r[0] >= 30.0)
         assert (ctrl.slip_bias == 0.0) == (time_constant == OFF)
-    assert late[OFF] >= 0.009 and late[5.0] <= 2e-4, late
+    assert late[OFF] >= 0.008 and late[5.0] <= 1e-4, late
     assert -0.3 < math.degrees(ctrl.slip_bias) < -0.05
 
 
@@ -327,10 +339,29 @@ def test_step_cost():
 def test_a_long_drive_on_a_wrong_model_does_not_drift_into_a_limit_cycle(scenario):
     """Two minutes at 10 m/s, the controller's model 30 % off (compare's `model+30`), ABS + VG SMC on
     the emulated car: without the leakage p_hat creeps up on the EPS lag (1.06x nominal after 30 s)
-    until the cascade cycles, 5.9 / 12.1 m off the path; with it the error stays within 1.7 / 1.9 cm
+    until the cascade cycles, 5.9 / 12.1 m off the path; with it the error stays within 1.5 / 2.0 cm
     (measured; ttc.md section 14)."""
     def worst(leakage: float) -> float:
         (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [10.0], ["model+30"], overrides=[f"ttc.leakage={leakage}"])
         return sim.run(dict(case.spec, duration=120.0), case.sim_config()).metrics["lat_err_max_m"]
     assert worst(0.0) > 1.0
     assert worst(ABSParams().leakage) < 0.03
+
+
+def test_drive_after_drive_on_a_wrong_model_p_hat_stays_near_nominal():
+    """Each curve entry pushes p_hat up (+5 % a drive at 30 m/s with `model+30`); saved and loaded
+    at every restart, with a leak of 0.05 1/s it ratchets to 1.19x nominal over six 20 s drives and
+    the sixth ends 0.14 m RMS off the path (0.39 m peak); with the default it holds 1.04x and
+    0.046 m (measured; ttc.md section 14)."""
+    def sixth(leakage: float) -> tuple[float, float]:
+        """p_hat over nominal after the sixth drive, and that drive's lateral RMS."""
+        (case,) = build_cases([_RAMP], ["abs"], ["vg_smc"], [30.0], ["model+30"], overrides=[f"ttc.leakage={leakage}"])
+        learned = None
+        for _ in range(6):
+            result = sim.run(case.spec, case.sim_config(), learned)
+            learned = result.learned
+        return learned["blocks"]["ttc"]["values"]["p_hat"] / Chain(case.chain).ttc.p_nominal, result.metrics["lat_err_rms_m"]
+    p, rms = sixth(0.05)
+    assert p > 1.15 and rms > 0.1
+    p, rms = sixth(ABSParams().leakage)
+    assert p < 1.06 and rms < 0.06

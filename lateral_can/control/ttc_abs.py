@@ -78,7 +78,7 @@ class ABSParams(FrozenParams):
     factor_max: float = 1.2     #   [factor_min, factor_max] * nominal (1.4 lets p_hat run high enough on
                                 #   the compliant gear to destabilise the cascade at 9 m/s, ttc.md s. 8)
     dead_zone: float = 1e-3     # no adaptation while sqrt(z1^2 + z2^2 + z3^2) <= dead_zone
-    leakage: float = 0.05       # 1/s, sigma-modification of the vartheta and p laws towards nominal (s. 14)
+    leakage: float = 0.2        # 1/s, sigma-modification of the vartheta and p laws towards nominal (s. 14)
     feedforward: str = "steady_state"
     ff_curvature: str = "estimate"       # curvature for feedforward and beta_ss: "estimate" or "measured"
     slip_reference: str = "scheduled"   # "none", "steady_state", "measured" (as in BSParams), "scheduled"
