@@ -36,16 +36,16 @@ def test_model_mismatch_stays_on_the_path(nominal, scenario, speed, perturbation
     assert r["lat_err_rms_m"] <= min(3.0 * n["lat_err_rms_m"], 0.06), (r["lat_err_rms_m"], n["lat_err_rms_m"])
 
 
-SLOW_EPS = ["ttc.l2=1e5", "ttc.l3=1e5", "ttc.leakage=0.01"]    # ttc.md section 13: the option
+FROZEN = ["ttc.l2=inf", "ttc.l3=inf"]    # the plant-parameter laws off (ttc.md section 13)
 
 
 @pytest.mark.parametrize("scenario", ["ttc-ramp-0.003", "ttc-sine-0.005"])
-def test_the_slow_eps_option_keeps_a_60_ms_late_eps_on_the_path(scenario):
+def test_frozen_plant_laws_keep_a_60_ms_late_eps_on_the_path_drive_after_drive(scenario):
     """10 m/s, the car's EPS 60 ms later than the model's: the default laws drift into a cycle
-    (measured 0.43 / 0.93 m lateral RMS), the slower laws with their smaller leak hold 0.063 /
-    0.065 m."""
-    def rms(sets):
-        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [10.0], ["delay+60"], overrides=sets)
+    (measured 0.58 / 0.88 m lateral RMS); with vartheta and p frozen at nominal three drives in a
+    row hold 0.055 / 0.063 m each (nothing is learnt between them)."""
+    def rms(sets, drives=1):
+        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [10.0], ["delay+60"], overrides=sets, drives=drives)
         return run_case(case)["lat_err_rms_m"]
     assert rms([]) > 0.3
-    assert rms(SLOW_EPS) < 0.1
+    assert rms(FROZEN, drives=3) < 0.1

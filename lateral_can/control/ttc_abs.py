@@ -70,7 +70,7 @@ class ABSParams(FrozenParams):
     c3: float = 3.0             # 1/s
     l1: float = 7.0             # adaptation weights lambda1..3: curvature (on theta1 = v^2*kappa),
     l2: float = 1e4             #   vartheta = a22,
-    l3: float = 1e4             #   p = 1/b2
+    l3: float = 1e4             #   p = 1/b2 (l2, l3 = math.inf: that law frozen at nominal; ttc.md s. 13)
     l1_speed: float = 20.0      # m/s: above it lambda1 grows as v (the curvature loop loses damping at
                                 #   high speed with a fixed lambda1: 0.28 m cycling at 40 m/s; ttc.md s. 8)
     kappa_max: float = 0.2      # 1/m, projection bound |kappa_hat| <= kappa_max
@@ -100,10 +100,13 @@ class ABSParams(FrozenParams):
             value = getattr(self, name)
             if not (_isfinite(value) and value > 0.0):
                 raise ValueError(f"abs.{name} must be > 0, got {value!r}")
-        for name in ("l1", "l2", "l3", "l1_speed", "kappa_max", "factor_min"):
+        for name in ("l1", "l1_speed", "kappa_max", "factor_min"):
             value = getattr(self, name)
             if not (_isfinite(value) and value > 0.0):
                 raise ValueError(f"abs.{name} must be > 0, got {value!r}")
+        for name in ("l2", "l3"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"abs.{name} must be > 0 (math.inf: the law frozen), got {getattr(self, name)!r}")
         if not (_isfinite(self.factor_max) and 0.0 < self.factor_min <= 1.0 <= self.factor_max):
             raise ValueError("abs.factor_max must be finite with factor_min <= 1 <= factor_max")
         for name in ("dead_zone", "leakage"):
