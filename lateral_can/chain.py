@@ -178,7 +178,7 @@ class Chain:
                       angle_limiter=self.angle_limiter, merge=self.merge)
         return blocks
 
-    def load_learned_state(self, name: str, state: Mapping[str, float]) -> None:
+    def load_block_state(self, name: str, state: Mapping[str, float]) -> None:
         """Load block `name`'s learned state; a stiffness factor retunes the EKF and the TTC at once,
         so that the TTC's state, loaded after it (blocks() order), lands on the retuned model."""
         getattr(self, name).load_learned_state(state)

@@ -156,7 +156,7 @@ def import_chain(chain, state: Mapping[str, Any]) -> tuple[dict[str, dict[str, f
             raise StateFileError(f"{name}: values must be finite numbers for exactly {', '.join(sorted(keys))}")
         plan.append((name, block, {k: float(v) for k, v in values.items()}))
     for name, block, values in plan:        # blocks() order: the stiffness factor before the TTC
-        chain.load_learned_state(name, values)
+        chain.load_block_state(name, values)
     loaded = {name: dict(block.learned_state()) for name, block, _ in plan}
     return loaded, notes
 

@@ -165,7 +165,7 @@ def test_a_saved_factor_retunes_the_chain_before_the_ttc_loads_its_state():
     """The ABS's saved p_hat and vartheta_hat are on the retuned model: a restart gets them back
     exactly, not clipped or rescaled by the nominal model's bounds."""
     chain = stiff_chain()
-    chain.load_learned_state("stiffness", {"factor": 0.55})
+    chain.load_block_state("stiffness", {"factor": 0.55})
     assert chain.ekf.vehicle == scaled(MODEL, 0.55) and chain.ttc.p_nominal == pytest.approx(1.0 / scaled(MODEL, 0.55).coefficients().b2)
     chain.ttc.reset(vartheta_hat=1.2 * chain.ttc.vartheta_nominal, p_hat=1.9 * chain.ttc.p_nominal)
     saved = export_chain(chain)
@@ -182,7 +182,7 @@ def test_a_saved_factor_retunes_the_chain_before_the_ttc_loads_its_state():
 
 def test_a_reloaded_ttc_is_built_on_the_retuned_model_with_the_old_estimates():
     chain = stiff_chain()
-    chain.load_learned_state("stiffness", {"factor": 1.4})
+    chain.load_block_state("stiffness", {"factor": 1.4})
     chain.ttc.reset(vartheta_hat=0.8 * chain.ttc.vartheta_nominal, p_hat=1.1 * chain.ttc.p_nominal)
     old = chain.ttc
     new = ABSTracker(ABSParams(c1=old.params.c1 * 0.9), MODEL)
