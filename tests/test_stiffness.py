@@ -166,7 +166,8 @@ def test_a_saved_factor_retunes_the_chain_before_the_ttc_loads_its_state():
     exactly, not clipped or rescaled by the nominal model's bounds."""
     chain = stiff_chain()
     chain.load_block_state("stiffness", {"factor": 0.55})
-    assert chain.ekf.vehicle == scaled(MODEL, 0.55) and chain.ttc.p_nominal == pytest.approx(1.0 / scaled(MODEL, 0.55).coefficients().b2)
+    retuned = scaled(MODEL, 0.55)
+    assert chain.ekf.vehicle == retuned and chain.ttc.p_nominal == pytest.approx(1.0 / retuned.coefficients().b2)
     chain.ttc.reset(vartheta_hat=1.2 * chain.ttc.vartheta_nominal, p_hat=1.9 * chain.ttc.p_nominal)
     saved = export_chain(chain)
     assert list(saved["blocks"]) == ["stiffness", "ttc"]

@@ -21,8 +21,12 @@ has V3' = -c1*z1^2 - c2*z2^2 - c3*z3^2 (v and kappa constant).  Added against dr
 (erratum 5): projection of each estimate onto bounds, a dead zone on |z|, and
 ``adapt=False`` freezes all three.  Against the drift of vartheta_hat and p_hat on the EPS's
 unmodelled lag (p_hat creeps up until the cascade cycles: a 2-minute drive at 10 m/s on a model
-30 % off ends 12 m off the path), sigma-modification towards the nominal values:
-vartheta_hat' -= leakage*(vartheta_hat - vartheta_n), p_hat' -= leakage*(p_hat - p_n) (ttc.md s. 14).  theta1_hat' in ubar is the rate actually applied
+30 % off ends 12 m off the path, and saved at each restart it ratchets up drive after drive),
+sigma-modification towards the nominal values (ttc.md section 14):
+
+    vartheta_hat' -= leakage*(vartheta_hat - vartheta_n),   p_hat' -= leakage*(p_hat - p_n)
+
+theta1_hat' in ubar is the rate actually applied
 (after projection, dead zone and ``adapt``): it is the true derivative of alpha2.
 
 The feedforward replaces the *nominal* design model's steady state -a22_n*kappa/b2_n,
