@@ -169,8 +169,10 @@ def test_serial_runs_repeat_and_dask_gives_the_same_rows(serial_rows):
     again = compare.run_serial(_small()[:2])
     assert compare.same_rows(again, serial_rows[:2])
     done = []
-    on_dask = compare.run_dask(_small(), workers=2, progress=done.append)
-    assert len(done) == len(on_dask) == len(serial_rows)
+    two = compare.build_cases([RAMP], ["abs"], ["abs"], [20.0], duration=2.0, drives=2)   # the learned state travels
+    *on_dask, last = compare.run_dask([*_small(), *two], workers=2, progress=done.append)
+    assert compare.same_rows([last], compare.run_serial(two)) and last["drives"] == 2
+    assert len(done) == len(on_dask) + 1 and len(on_dask) == len(serial_rows)
     assert compare.same_rows(on_dask, serial_rows)
     assert compare.without_wall_time(on_dask)[0] == compare.without_wall_time(serial_rows)[0]
     changed = [dict(r) for r in on_dask]
