@@ -10,7 +10,9 @@ figures below."""
 
 import pytest
 
+from lateral_can import scenarios, sim
 from lateral_can.compare import build_cases, run_case
+from lateral_can.sim import failed_criteria
 
 CASES = [("ttc-ramp-0.003", 30.0, "mass-30"), ("ttc-ramp-0.003", 30.0, "cornering+30"),
          ("ttc-ramp-0.003", 30.0, "model-30"), ("ttc-ramp-0.003", 10.0, "yaw_inertia-30"),
@@ -49,3 +51,18 @@ def test_frozen_plant_laws_keep_a_60_ms_late_eps_on_the_path_drive_after_drive(s
         return run_case(case)["lat_err_rms_m"]
     assert rms([]) > 0.3
     assert rms(FROZEN, drives=3) < 0.1
+
+
+def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
+    """The 40 m/s lane's cycling (ttc.md section 9) once left seeds 3 and 4 0.31 / 0.95 m off the
+    path; with the leak of p_hat (section 14) seeds 1-5 peak at 0.26, 0.20, 0.26, 0.25, 0.21 m,
+    within the scenario's 0.3 m (measured), and seed 4 without the leak still cycles."""
+    spec = scenarios.load("bank-lanes")
+
+    def run(seed, sets=()):
+        c = scenarios.service_config(spec, None, list(sets), {})
+        return sim.run(spec, sim.SimConfig(chain=c.chain, safety=c.safety, seed=seed))
+
+    for seed in range(1, 6):
+        assert failed_criteria(run(seed)) == [], seed
+    assert run(4, ["ttc.leakage=0"]).metrics["lat_err_max_m"] > 0.5
