@@ -115,19 +115,16 @@ class LateralEkf:
 
     def __init__(self, params: EkfParams = EkfParams(), vehicle: VehicleParams = VehicleParams()) -> None:
         self.params = params
-        self.vehicle = vehicle
-        self._c: BicycleCoefficients = vehicle.coefficients()
         self._min_speed = params.min_speed
-        self._dt = -1.0
         self._k: tuple[float, ...] = ()
-        self._inv_mg = 1.0 / (vehicle.mass * G)
+        self.retune(vehicle)
         self.reset()
 
     def retune(self, vehicle: VehicleParams) -> None:
-        """A new bicycle model (estimation/stiffness.py), the state and P kept; the step
-        constants are rebuilt at the next step."""
+        """The bicycle model (at construction; later a new one from estimation/stiffness.py, the
+        state and P kept); the step constants are rebuilt at the next step."""
         self.vehicle = vehicle
-        self._c = vehicle.coefficients()
+        self._c: BicycleCoefficients = vehicle.coefficients()
         self._inv_mg = 1.0 / (vehicle.mass * G)
         self._dt = -1.0
 
