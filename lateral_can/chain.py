@@ -26,6 +26,16 @@ the jerk and rate clips of command jitter (docs/derivations/ttc.md, section 12).
 engagement on the TTC tracks a merge path (control/merge.py) from the car to the path,
 within half the ISO bounds, so it starts from no error instead of a step.
 
+The blocks between the sensors and the command work in road-wheel angles, and the steering's
+compliance (models/vehicle.py, K_c) lies between those and the steering wheel's:
+
+    delta = theta/i_s - K_c*a_y      (the EKF, the stiffness estimator, the TTC's input)
+    theta_target = i_s*(delta_des + K_c*a_y)
+
+with a_y the accelerometer's reading (0 while it is not finite).  Without it the gear's
+give reads as understeer: the stiffness factor settled at 0.91 on the nominal car and the ABS's
+curvature estimate carried 5 % of bias on the seed's ramp (docs/derivations/stiffness.md).
+
 Controllers are chosen by name (`TTCS`, `SACS`); any TTC cascades with any SAC.
 The chain holds the controller's nominal models (`vehicle`, `eps`): every block is
 built from them, so each model parameter has one place.
@@ -158,6 +168,7 @@ class Chain:
         self.angle_limiter = LateralLimiter(
             dataclasses.replace(params.lateral_limits, max_lat_accel=math.inf, max_lat_jerk=math.inf), params.vehicle)
         self._ratio = params.vehicle.steering_ratio
+        self._compliance = params.vehicle.steer_compliance
         self._inv_m = 1.0 / params.vehicle.mass
         self._limit = params.eps.torque_limit
         self._mode = Mode.OFF
@@ -219,7 +230,8 @@ class Chain:
         (yaw_rate, lat_accel, speed, steer_angle, torque_applied, e_y, e_psi, kappa, kappa_rate,
          mode, angle_target, path_age) = inp
         ratio = self._ratio
-        delta = steer_angle / ratio
+        give = self._compliance * lat_accel if _isfinite(lat_accel) else 0.0
+        delta = steer_angle / ratio - give
         ekf = self.ekf.step(dt, yaw_rate, lat_accel, speed, delta)
         if self.stiffness is not None:
             self.stiffness.step(dt, yaw_rate, lat_accel, delta, speed)
@@ -249,7 +261,7 @@ class Chain:
                                                          bank)),
                                 adapt and not self._cut, adapt and not self._saturated)
             delta_des, valid, kappa_est = ttc[0], ttc[1] and path[2], ttc[2]
-            target = delta_des * ratio
+            target = (delta_des + give) * ratio
         else:
             ttc, delta_des, valid, kappa_est = None, NAN, True, NAN
             target = angle_target
@@ -272,5 +284,6 @@ class Chain:
 
 
 # Hot path: enum members looked up once (about 0.2 us per lookup in CPython 3.11).
+_isfinite = math.isfinite
 _OFF, _CASCADE = Mode.OFF, Mode.CASCADE
 _LAT_ACCEL = int(Limit.LAT_ACCEL)

@@ -26,9 +26,10 @@ The parameter file (TOML, config keys only, so ``--config`` of run, sim and demo
 The transfer function has no config key of its own: what the chain uses of it is the
 steady-state gain, and the one model parameter that scales it without touching the
 dynamics is the steering ratio.  The effective ratio s*ratio fits the bins' gains G_k
-with the configured understeer gradient: 1/G_k = s*(L + K_us*v_k^2), least squares in s.
-It lumps whatever lies between the steering-wheel sensor and the road wheels (gear
-compliance, backlash) with the geometric ratio.  The bins, and with two or more speeds
+with the configured understeer gradient and steering compliance (models/vehicle.py):
+1/G_k = s*(L + (K_us + K_c)*v_k^2), least squares in s.  It lumps whatever else lies between
+the steering-wheel sensor and the road wheels (backlash, a compliance the model lacks) with the
+geometric ratio.  The bins, and with two or more speeds
 a free fit 1/G = a + c*v^2, are written as comments.
 """
 
@@ -166,7 +167,7 @@ def identify_curvature_tf(series: Mapping, vehicle: VehicleParams = VehicleParam
         if r.count >= params.min_samples and math.isfinite(gain) and gain > 0.0:
             bins.append(BinGain(params.speed_edges[k], params.speed_edges[k + 1], est.bin_speed(k), gain, r.count,
                                 est.trusted(k)))
-    wheelbase, k_us = vehicle.wheelbase, vehicle.understeer_gradient()
+    wheelbase, k_us = vehicle.wheelbase, vehicle.steer_gradient()
     if bins:
         model = np.array([wheelbase + k_us * b.speed ** 2 for b in bins])
         inv = np.array([1.0 / b.dc_gain for b in bins])
@@ -218,10 +219,10 @@ def parameter_file(eps: EpsIdentification | None = None, eps_log: str | None = N
         if curvature.free_fit is not None:
             a, c = curvature.free_fit
             lines.append(f"#   free fit 1/G = {a:.4g} + {c:.4g}*v^2 (model: {vehicle.wheelbase:.4g} + "
-                         f"{vehicle.understeer_gradient():.4g}*v^2)")
+                         f"{vehicle.steer_gradient():.4g}*v^2)")
         if curvature.bins:
             lines += [f"# effective steering ratio: {curvature.ratio_scale:.4f} x the configured "
-                      f"{vehicle.steering_ratio:g}, with its understeer gradient",
+                      f"{vehicle.steering_ratio:g}, with its understeer gradient and steering compliance",
                       "[vehicle]",
                       f"steering_ratio = {_g(curvature.steering_ratio)}", ""]
         else:

@@ -1,5 +1,6 @@
 """The chain: wiring, modes, determinism and bad input."""
 
+import dataclasses
 import math
 
 import pytest
@@ -9,6 +10,8 @@ from hypothesis import strategies as st
 from lateral_can.chain import SACS, TTCS, Chain, ChainInput, ChainParams, Mode
 from lateral_can.control.smc import VgSmcParams
 from lateral_can.control.ttc_bs import BSParams
+from lateral_can.models.vehicle import VehicleParams
+from lateral_can.safety.lateral_limits import LateralLimits
 from lateral_can.scenarios import load
 from lateral_can.sim import SimConfig, run
 
@@ -99,3 +102,24 @@ def test_runs_are_bit_identical():
         assert a.trace[key].tobytes() == b.trace[key].tobytes()
     c = run(load("sac-square-18"), SimConfig(seed=4))
     assert c.trace["beta_est"].tobytes() != a.trace["beta_est"].tobytes()   # the noise seed does matter
+
+
+def test_the_steering_compliance_lies_between_the_wheel_and_the_blocks():
+    """A car whose gear gives up K_c*a_y of the angle (models/vehicle.py): the chain that models it sees
+    the road-wheel angle the rigid chain sees on the rigid car (EKF, TTC to 1e-12), and steers the wheel
+    N*K_c*a_y further (1.2 m/s^2: 0.35 deg).  The ISO acceleration and jerk bounds are off: the lateral
+    limiter works on the wheel's angle, anchored to the accelerometer, and reaches the same window only
+    after its anchor time."""
+    limits = LateralLimits(max_lat_accel=math.inf, max_lat_jerk=math.inf)
+    rigid = Chain(ChainParams(vehicle=dataclasses.replace(VehicleParams(), steer_compliance=0.0),
+                              lateral_limits=limits))
+    compliant = Chain(ChainParams(lateral_limits=limits))
+    give = VehicleParams().steer_compliance * 1.2 * VehicleParams().steering_ratio
+    for x in drive():
+        a = rigid.step(0.01, x)
+        b = compliant.step(0.01, x._replace(steer_angle=x.steer_angle + give))
+        assert b.beta == pytest.approx(a.beta, rel=1e-12, abs=1e-15)
+        assert b.delta_des == pytest.approx(a.delta_des, rel=1e-12, abs=1e-15)
+        assert b.kappa_est == pytest.approx(a.kappa_est, rel=1e-12, abs=1e-15)
+        assert b.theta_ref - a.theta_ref == pytest.approx(give, rel=1e-9)
+    assert math.degrees(give) == pytest.approx(0.349, abs=0.001)

@@ -118,10 +118,23 @@ def truth_gain(car, t_from: float = 8.0) -> float:
     return float(np.mean(rows[:, 1]) / np.mean(rows[:, 2] / CAR.steering_ratio))
 
 
+def test_the_models_steering_compliance_is_the_emulated_gears(drive):
+    """VehicleParams.steer_compliance K_c = (t_p + t_m)*m*lr/(L*i_s^2*k) = 3.386e-4 rad/(m/s^2) against
+    the emulator's truth from the ramp on (t >= 3 s, a_y 0.2-1.4 m/s^2): theta/i_s - delta = K*a_y + c
+    gives K = 3.55e-4 (+5 %; the trail falls with the slip angle) and c = 0.23 deg at the steering wheel,
+    the gear's backlash (half its 0.5 deg band: a constant, not a compliance)."""
+    _, car = drive
+    rows = np.array([(x.theta / CAR.steering_ratio - x.delta, x.lat_accel) for t, x, *_ in car.log if t >= 3.0])
+    k, c = np.linalg.lstsq(np.column_stack([rows[:, 1], np.ones(len(rows))]), rows[:, 0], rcond=None)[0]
+    assert CAR.steer_compliance == pytest.approx(3.386e-4, rel=1e-3)
+    assert k == pytest.approx(CAR.steer_compliance, rel=0.15)
+    assert math.degrees(c) * CAR.steering_ratio == pytest.approx(SteeringParams().backlash_deg / 2.0, abs=0.05)
+
+
 def test_drive_recovers_the_emulators_steady_state_gain_within_5_percent(drive):
     """Measured: the 20 m/s bin G(1) = 0.22922 (1/m)/rad against the emulator's 0.22662 (+1.2 %;
-    the bicycle alone, at the rack, 0.2397); effective ratio 15.69 against 15 * 0.2397/0.2266 = 15.87
-    (-1.1 %)."""
+    the bicycle with the model's steering compliance 0.2322, the tyres alone 0.2397); effective ratio
+    15.20 against 15 * 0.2322/0.2267 = 15.37 (-1.1 %; 15.69 without the compliance in the model)."""
     path, car = drive
     result = identify_log(path, codec())
     assert isinstance(result, CurvatureIdentification)
@@ -130,7 +143,7 @@ def test_drive_recovers_the_emulators_steady_state_gain_within_5_percent(drive):
     assert b.trusted and result.samples == 2001
     gain = truth_gain(car)
     assert abs(b.dc_gain / gain - 1.0) < 0.03
-    bicycle = 1.0 / (CAR.wheelbase + CAR.understeer_gradient() * b.speed ** 2)
+    bicycle = 1.0 / (CAR.wheelbase + CAR.steer_gradient() * b.speed ** 2)
     assert abs(result.steering_ratio / (CAR.steering_ratio * bicycle / gain) - 1.0) < 0.03
     assert result.free_fit is None                       # one speed: no free fit
 
@@ -164,7 +177,7 @@ def test_cli_identify_writes_a_file_sim_runs_with(sweep, drive, tmp_path):
     assert r.exit_code == 0, r.output
     assert "sweep.log: hoist sweep, J = 0.047221 kg m^2" in r.output
     ratio = re.search(r"drive\.log: drive, 1 speed bin\(s\), effective steering ratio (\d+\.\d{3})\b", r.output)
-    assert ratio and float(ratio[1]) == pytest.approx(15.69, abs=0.02), r.output     # the closed-loop drive's
+    assert ratio and float(ratio[1]) == pytest.approx(15.20, abs=0.02), r.output     # the closed-loop drive's
     data = tomllib.loads(out.read_text())
     assert data["eps"]["damping"] == pytest.approx(3.77, rel=0.01)
     r = CliRunner().invoke(main, ["sim", "-s", "sac-step-30", "--config", str(out)])

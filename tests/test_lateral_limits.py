@@ -588,7 +588,7 @@ def test_a_cut_holds_the_ttc_laws_and_only_a_saturation_holds_its_slip_bias(boun
     acceleration cut (a saturation it would wind up on; ttc.md section 12)."""
     from lateral_can.chain import ChainInput, ChainParams
     tight = {"jerk": LateralLimits(max_lat_jerk=1e-6, max_lat_accel=math.inf),
-             "accel": LateralLimits(max_lat_accel=1e-3, max_lat_jerk=math.inf)}[bound]
+             "accel": LateralLimits(max_lat_accel=0.1, max_lat_jerk=math.inf)}[bound]     # 276 of 300 cut
     bit = {"jerk": Limit.LAT_JERK, "accel": Limit.LAT_ACCEL}[bound]
     chain = Chain(ChainParams(lateral_limits=tight))
     ttc = chain.ttc

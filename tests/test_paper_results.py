@@ -134,21 +134,22 @@ def test_bank_error_within_1_deg_on_13_19_and_38():
                    "docs/paper_results.md")
 def test_abs_curvature_estimate_within_5_percent_in_4_s():
     """Target: the ABS curvature estimate within 5 % in <= 4 s.  Measured on the seed's ramp to
-    0.003 1/m at 20 m/s: it enters the band at the ramp's end but leaves it until 13.8 s
-    later; from 4 s on the error is 2.8 % on average and 8.6 % at worst."""
+    0.003 1/m at 20 m/s: it enters the band at the ramp's end but leaves it until 13.1 s
+    later; from 4 s on the error is 2.7 % on average and 9.8 % at worst."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
     assert seg["converged_s"] <= 4.0
 
 
 def test_abs_curvature_estimate_on_average_and_where_it_fails():
     """What the estimate does meet, and the 9 m/s lane of bank-lanes: from 4 s into the seed's
-    ramp the mean error is 5.1 % (last second 3.9 %; 2.8 / 1.8 % before the leakage of p_hat,
-    ttc.md section 14: p_hat no longer takes up the gear's compliance, kappa_hat does); in the
-    40 and 35.8 m/s lanes 4.1 and 6.6 % (4.3 and 4.1 % before); at 8.9 m/s the cascade no longer
-    hunts (the scheduled heading reference, ttc.md section 11) and the estimate's bias is 6.9 %
-    (70 % before the leakage, 97 % swinging before section 11; docs/paper_results.md)."""
+    ramp the mean error is 2.7 % (last second 2.4 %); 5.1 / 3.9 % while the chain did not model
+    the steering's compliance (models/vehicle.py) and the leak of p_hat (ttc.md section 14) left
+    kappa_hat to take up the gear's give; in the 40 and 35.8 m/s lanes 5.7 and 5.1 %; at 8.9 m/s
+    the cascade no longer hunts (the scheduled heading reference, ttc.md section 11) and the
+    estimate's bias is 5.9 % (70 % before the leakage, 97 % swinging before section 11;
+    docs/paper_results.md)."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
-    assert seg["err_after_4s_mean_pct"] <= 6.0 and seg["err_last_s_mean_pct"] <= 5.0
+    assert seg["err_after_4s_mean_pct"] <= 3.5 and seg["err_last_s_mean_pct"] <= 3.5
     lanes = ev.curvature_segments("bank-lanes")
     assert [round(s["speed"], 1) for s in lanes][:2] == [40.0, 35.8]
     assert all(s["err_after_4s_mean_pct"] <= 7.5 for s in lanes[:2])

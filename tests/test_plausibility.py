@@ -285,12 +285,13 @@ def test_all_three_disagreeing_blames_no_one():
 
 
 def test_the_steering_model_is_the_steady_state_of_models_vehicle():
-    # Exact steady cornering (vehicle.steady_state) on a flat road agrees to 1e-9 rad/s.
+    # Exact steady cornering (vehicle.steady_state, with the steering's compliance) on a flat road
+    # agrees to 1e-9 rad/s.
     tight = PlausibilityParams(tol_abs=1e-9, tol_rel=1e-12, bank_accel=1e-12)
     c = CAR.coefficients()
     for v, kappa in ((8.0, 0.02), (20.0, -0.004), (35.0, 0.002)):
         mon = PlausibilityMonitor(tight, CAR)
-        theta = CAR.steering_ratio * steady_state(c, v, kappa).delta
+        theta = CAR.steering_ratio * (steady_state(c, v, kappa).delta + CAR.steer_compliance * v * v * kappa)
         for _ in range(5):
             r = mon.step(DT, v * kappa, v * v * kappa, v, theta)
         assert r.pairs == 0 and r.ok
@@ -302,7 +303,7 @@ def test_bank_allowance_by_pair():
     # Steady cornering on a bank: a_y reads v*r - g*sin(bank), the steering follows the tire
     # force.  9 deg (the default's 1.5 m/s^2 is 8.8 deg) passes; 15 deg is seen.
     v, kappa = 25.0, 0.004
-    k_us, L = CAR.understeer_gradient(), CAR.wheelbase
+    k_us, L = CAR.steer_gradient(), CAR.wheelbase
     for bank_deg, expect in ((8.0, 0), (15.0, PAIR_YAW_LAT)):
         a = v * v * kappa - G * math.sin(math.radians(bank_deg))
         theta = CAR.steering_ratio * (L * kappa + k_us * a)

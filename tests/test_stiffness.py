@@ -131,7 +131,8 @@ def test_the_chain_retunes_the_ekf_and_the_ttc_and_a_reset_restores_the_model():
     chain = Chain(ChainParams(stiffness=StiffnessParams(enabled=True)))
     p0 = chain.ttc.p_nominal
     for r, a_y, delta, v in cornering(scaled(MODEL, 1.6), seconds=30.0, bank_deg=0.0):
-        chain.step(DT, ChainInput(r, a_y, v, delta * MODEL.steering_ratio, 0.0, mode=Mode.OFF))
+        theta = (delta + MODEL.steer_compliance * a_y) * MODEL.steering_ratio      # the model's compliant gear
+        chain.step(DT, ChainInput(r, a_y, v, theta, 0.0, mode=Mode.OFF))
     x = chain.stiffness.factor
     assert x == pytest.approx(1.6, rel=0.03)
     assert chain.ekf.vehicle.cf == pytest.approx(MODEL.cf * x) and chain.ekf.vehicle.mass == MODEL.mass

@@ -46,7 +46,15 @@ class BicycleCoefficients(NamedTuple):
 
 @dataclass(frozen=True)
 class VehicleParams(FrozenParams):
-    """Mid-size sedan defaults (about 1.6 t, 2.8 m wheelbase, slightly understeering)."""
+    """Mid-size sedan defaults (about 1.6 t, 2.8 m wheelbase, slightly understeering).
+
+    steer_compliance: the aligning moment twists the torsion bar, gear and tie rods, so the road
+    wheels turn less than theta/i_s by about K_c*a_y (the front force is m*lr/L*a_y in steady
+    cornering): K_c = (t_p + t_m)*m*lr/(L*i_s^2*k) with the trail t_p + t_m at zero slip and the
+    gear stiffness k at the pinion.  The default is the emulated car's (hil/eps.py k = 600 N m/rad,
+    models/tire.py 0.03 + 0.02 m): 3.386e-4 rad/(m/s^2), a tenth of its tyres' K_us.  The chain
+    (chain.py) turns the measured angle into the road-wheel angle and its command back with it;
+    the emulator ignores the field (its compliance is the gear's spring).  0: a rigid steering."""
 
     mass: float = 1600.0           # kg
     yaw_inertia: float = 2500.0    # kg m^2 (Iz)
@@ -55,6 +63,8 @@ class VehicleParams(FrozenParams):
     cf: float = 100_000.0          # N/rad, front axle cornering stiffness
     cr: float = 120_000.0          # N/rad, rear axle cornering stiffness
     steering_ratio: float = 15.0   # steering-wheel (pinion) angle / road-wheel angle
+    steer_compliance: float = 3.386e-4   # rad/(m/s^2), K_c: road-wheel angle the steering gives up per
+                                   #   m/s^2 of lateral acceleration (delta = theta/i_s - K_c*a_y; below)
     min_speed: float = 1.0         # m/s, below it the 1/v terms are held at this speed
 
     def __post_init__(self) -> None:
@@ -62,6 +72,8 @@ class VehicleParams(FrozenParams):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"vehicle.{name} must be a positive finite number, got {value!r}")
+        if not (math.isfinite(self.steer_compliance) and self.steer_compliance >= 0.0):
+            raise ValueError(f"vehicle.steer_compliance must be finite and >= 0, got {self.steer_compliance!r}")
 
     @property
     def wheelbase(self) -> float:
@@ -79,8 +91,12 @@ class VehicleParams(FrozenParams):
         )
 
     def understeer_gradient(self) -> float:
-        """K_us in rad/(m/s^2): delta_ss = L*kappa + K_us*v^2*kappa."""
+        """K_us in rad/(m/s^2): delta_ss = L*kappa + K_us*v^2*kappa (the tyres')."""
         return self.mass / self.wheelbase * (self.lr / self.cf - self.lf / self.cr)
+
+    def steer_gradient(self) -> float:
+        """K_us + K_c: the understeer the steering-wheel angle shows, theta_ss/i_s = L*kappa + (K_us + K_c)*a_y."""
+        return self.understeer_gradient() + self.steer_compliance
 
 
 class SteadyCornering(NamedTuple):

@@ -22,7 +22,8 @@ each role is judged plausible or not, with a reason (docs/safety.md):
 - INCONSISTENT: two-out-of-three voting over three yaw-rate estimates, all low-passed
   (filter_tau): the measured r, r_a = a_y/v and the steering model's steady-state
   r_d = v*kappa_ss, where theta/steering_ratio = (L + K_us*v^2)*kappa_ss is
-  models.vehicle.steady_state's relation (5.34) (L and K_us from VehicleParams).  A road
+  models.vehicle.steady_state's relation (5.34) (L from VehicleParams, K_us its steer_gradient():
+  the tyres' with the steering's compliance).  A road
   bank makes a_y read g*sin(bank) less than v*r at steady state and the steering follow
   the tire force, so the pairs differ by b = g*sin(bank)/v times 1 (r, r_a), u (r, r_d)
   and 1 - u (r_a, r_d), u = K_us*v^2/(L + K_us*v^2); each pair's tolerance is
@@ -169,7 +170,7 @@ class PlausibilityMonitor:
         self.vehicle = vehicle
         p = params
         self._wheelbase = vehicle.wheelbase
-        self._k_us = vehicle.understeer_gradient()
+        self._k_us = vehicle.steer_gradient()
         self._ratio = vehicle.steering_ratio
         self._bounds = ((-p.yaw_rate_max, p.yaw_rate_max, p.yaw_accel_max, p.yaw_rate_jump),
                         (-p.lat_accel_max, p.lat_accel_max, p.lat_jerk_max, p.lat_accel_jump),
