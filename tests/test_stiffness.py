@@ -14,6 +14,7 @@ from lateral_can.estimation.ekf import LateralEkf
 from lateral_can.estimation.stiffness import StiffnessEstimator, StiffnessParams, scaled
 from lateral_can.models.vehicle import G, VehicleParams
 from lateral_can.persistence import decode, encode, export_chain, import_chain
+from lateral_can import sim
 
 MODEL = VehicleParams()
 DT = 0.01
@@ -208,3 +209,18 @@ def test_the_factor_takes_most_of_a_model_mismatch_at_20_m_s(scenario, perturbat
     on = ["stiffness.enabled=true"]
     assert rms(perturbation, on) <= bound * rms("nominal", on)
     assert rms(perturbation, []) > 1.3 * rms("nominal", [])
+
+
+def test_a_long_held_curve_leaves_the_factor_of_the_nominal_car_at_one():
+    """Two minutes in ttc-ramp-0.003's curve at 30 m/s on the nominal car: one a_y, which does not
+    tell K_us from the offset c, so with a short memory the estimate wanders along that line
+    (forgetting 0.998, about 5 s: the factor 0.75 after 80 s, 0.89 at the end, the lateral RMS 0.0153 m
+    against 0.0100 m without the option); with the default's 100 s it ends 0.987 (measured)."""
+    def factor(sets):
+        (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [30.0], ["nominal"],
+                              overrides=["stiffness.enabled=true", *sets])
+        result = sim.run(dict(case.spec, duration=120.0), case.sim_config())
+        return result.learned["blocks"]["stiffness"]["values"]["factor"]
+    assert StiffnessParams().forgetting == 0.9999
+    assert factor([]) == pytest.approx(1.0, abs=0.03)
+    assert factor(["stiffness.forgetting=0.998"]) < 0.93

@@ -9,7 +9,7 @@ with the bank: feedforward.SteadyStateGains) gives it from the sensors alone:
                                          drops out; c a steering-angle offset)
 
 and K_us = (m/L)*(lr/Cf - lf/Cr) scales as 1/x when Cf and Cr do, so x = K_us(model)/K_us_hat.
-RLS (rls.py, forgetting 0.998) on low-passed r, a_y, delta and v, only in quasi-steady cornering
+RLS (rls.py, forgetting 0.9999) on low-passed r, a_y, delta and v, only in quasi-steady cornering
 (|a_y| >= min_lat_accel, |r'| <= max_yaw_accel, v >= min_speed).  Below about 0.5 m/s^2 the
 0.9 deg of steering-wheel angle the understeer takes is within the gear's friction and backlash
 and the estimate is unusable (docs/derivations/stiffness.md).  The factor handed to the chain is
@@ -40,7 +40,8 @@ _SCALE = 100.0      # regression on delta*100 and a_y*100 (K_us ~ 0.003 rad/(m/s
 class StiffnessParams(FrozenParams):
     enabled: bool = False           # the chain retunes the ABS TTC and the EKF from the factor
     filter_time: float = 0.5        # s, first-order prefilter of r, a_y, delta and v
-    forgetting: float = 0.998       # RLS lambda (memory about 5 s of gated samples)
+    forgetting: float = 0.9999      # RLS lambda (memory about 100 s of gated samples: a held curve has one
+                                    #   a_y, which does not tell K_us from c; 0.998 wandered 25 % in 80 s)
     min_lat_accel: float = 0.5      # m/s^2, |a_y| below: no sample
     max_yaw_accel: float = 0.02     # rad/s^2, |r'| above (prefiltered): no sample
     min_speed: float = 5.0          # m/s
