@@ -93,7 +93,7 @@ def test_the_applied_factor_follows_in_steps_with_its_time_constant():
 
 @pytest.mark.parametrize("key, value", [("filter_time", 0.0), ("min_lat_accel", math.nan), ("apply_time", -1.0),
                                         ("forgetting", 0.5), ("min_samples", 0), ("factor_min", 1.5),
-                                        ("factor_max", 0.9), ("resolution", 0.0)])
+                                        ("factor_max", 0.9), ("resolution", 0.0), ("max_std", 0.0)])
 def test_params_are_checked(key, value):
     with pytest.raises(ValueError, match=f"stiffness.{key}"):
         StiffnessParams(**{key: value})
@@ -213,14 +213,28 @@ def test_the_factor_takes_most_of_a_model_mismatch_at_20_m_s(scenario, perturbat
 
 def test_a_long_held_curve_leaves_the_factor_of_the_nominal_car_at_one():
     """Two minutes in ttc-ramp-0.003's curve at 30 m/s on the nominal car: one a_y, which does not
-    tell K_us from the offset c, so with a short memory the estimate wanders along that line
-    (forgetting 0.998, about 5 s: the factor 0.75 after 80 s, 0.89 at the end, the lateral RMS 0.0153 m
-    against 0.0100 m without the option); with the default's 100 s it ends 0.987 (measured)."""
-    def factor(sets):
-        (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [30.0], ["nominal"],
-                              overrides=["stiffness.enabled=true", *sets])
-        result = sim.run(dict(case.spec, duration=120.0), case.sim_config())
-        return result.learned["blocks"]["stiffness"]["values"]["factor"]
+    tell K_us from the offsets, so with a short memory the estimate wanders along that line
+    (forgetting 0.998, about 5 s: the factor ends 0.956; with the regression of before, a_y and an
+    offset only, 0.75 after 80 s and 0.89 at the end, the lateral RMS 0.0153 m against 0.0100 m
+    without the option); with the default's 100 s it ends 0.99 (measured)."""
     assert StiffnessParams().forgetting == 0.9999
-    assert factor([]) == pytest.approx(1.0, abs=0.03)
-    assert factor(["stiffness.forgetting=0.998"]) < 0.93
+    assert _factor("ttc-ramp-0.003", 30.0, 120.0) == pytest.approx(1.0, abs=0.02)
+    assert _factor("ttc-ramp-0.003", 30.0, 120.0, ["stiffness.forgetting=0.998"]) < 0.97
+
+
+def test_alternating_curves_too_gentle_to_tell_the_gears_offset_from_understeer_leave_the_factor():
+    """A minute of ttc-sine-0.005 at 10 m/s on the nominal car: its 0.5 m/s^2 peaks only just pass the
+    gate, so the samples sit at one |a_y| each side and the gear's load-side offset (backlash and
+    friction, changing sign with a_y) cannot be told from understeer.  K_us_hat's standard error stays
+    above 5 % of it and the factor stays 1; without the gate it read 0.61 (measured).  At 20 m/s the
+    sine's a_y spreads to 2 m/s^2 and the factor is the car's within 3 %."""
+    assert _factor("ttc-sine-0.005", 10.0, 60.0) == 1.0
+    assert _factor("ttc-sine-0.005", 10.0, 60.0, ["stiffness.max_std=1e6"]) < 0.7
+    assert _factor("ttc-sine-0.005", 20.0, 60.0) == pytest.approx(1.0, abs=0.03)
+
+
+def _factor(scenario, speed, seconds, sets=()):
+    (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [speed], ["nominal"],
+                          overrides=["stiffness.enabled=true", *sets])
+    result = sim.run(dict(case.spec, duration=seconds), case.sim_config())
+    return result.learned["blocks"]["stiffness"]["values"]["factor"]

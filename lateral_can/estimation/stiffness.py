@@ -5,14 +5,18 @@ C/Iz; a heavier car on less grip (and its opposite) moves both by one factor x, 
 factor" openpilot's paramsd learns against its bicycle model.  The steady state (5.34 corrected,
 with the bank: feedforward.SteadyStateGains) gives it from the sensors alone:
 
-    delta = L*r/v + K_us*a_y + c        (a_y the accelerometer's felt acceleration, so the bank
-                                         drops out; c a steering-angle offset)
+    delta = L*r/v + K_us*a_y + c + b*sign(a_y)    (a_y the accelerometer's felt acceleration, so
+                                                   the bank drops out; c a steering-angle offset,
+                                                   b the gear's load-side offset: backlash, friction)
 
 and K_us = (m/L)*(lr/Cf - lf/Cr) scales as 1/x when Cf and Cr do, so x = K_us(model)/K_us_hat.
 RLS (rls.py, forgetting 0.9999) on low-passed r, a_y, delta and v, only in quasi-steady cornering
 (|a_y| >= min_lat_accel, |r'| <= max_yaw_accel, v >= min_speed).  Below about 0.5 m/s^2 the
 0.9 deg of steering-wheel angle the understeer takes is within the gear's friction and backlash
-and the estimate is unusable (docs/derivations/stiffness.md).  The factor handed to the chain is
+and the estimate is unusable (docs/derivations/stiffness.md).  The factor follows K_us_hat only
+while its standard error sqrt(s2*P00) (s2 the a-priori error's running mean square) is below
+max_std of it: curves whose a_y sits at one magnitude each side tell K_us from b no better than
+a held curve tells it from c.  The factor handed to the chain is
 the estimate clipped to [factor_min, factor_max] and followed with time constant apply_time
 (a jump of the model is a jump of the loop gain), and moves in steps of at least `resolution`
 so that the blocks retune only when it matters.  Bad input leaves the state alone.
@@ -46,13 +50,16 @@ class StiffnessParams(FrozenParams):
     max_yaw_accel: float = 0.02     # rad/s^2, |r'| above (prefiltered): no sample
     min_speed: float = 5.0          # m/s
     min_samples: int = 100          # gated samples before the factor leaves 1
+    max_std: float = 0.05           # the factor follows K_us_hat only while its standard error is below
+                                    #   this share of it (the a_y in memory spread enough on one side)
     factor_min: float = 0.5
     factor_max: float = 2.0
     apply_time: float = 3.0         # s, time constant of the applied factor
     resolution: float = 0.002       # relative step of the applied factor
 
     def __post_init__(self) -> None:
-        for name in ("filter_time", "min_lat_accel", "max_yaw_accel", "min_speed", "apply_time", "resolution"):
+        for name in ("filter_time", "min_lat_accel", "max_yaw_accel", "min_speed", "apply_time", "resolution",
+                     "max_std"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"stiffness.{name} must be > 0, got {value!r}")
@@ -78,15 +85,17 @@ class StiffnessEstimator:
         self.params = params
         self._k_model = SteadyStateGains(vehicle).d1
         self._wheelbase = vehicle.wheelbase
+        self._memory = 1.0 / (1.0 - params.forgetting) if params.forgetting < 1.0 else math.inf
         if not self._k_model > 0.0:
             raise ValueError("stiffness: the vehicle model must understeer (K_us > 0)")
-        self._rls = RecursiveLeastSquares(RlsParams(n=2, forgetting=params.forgetting, initial_covariance=100.0))
+        self._rls = RecursiveLeastSquares(RlsParams(n=3, forgetting=params.forgetting, initial_covariance=100.0))
         self.reset()
 
     def reset(self) -> None:
         self._rls.reset()
         self._f: tuple[float, float, float, float] | None = None
         self.samples = 0
+        self._residual = 0.0        # running mean of the squared a-priori error (scaled units)
         self._smooth = 1.0
         self.factor = 1.0
 
@@ -122,10 +131,13 @@ class StiffnessEstimator:
         v = f[3] + a * (speed - f[3])
         self._f = (r, ay, d, v)
         if abs(ay) >= p.min_lat_accel and abs(r - f[0]) <= p.max_yaw_accel * dt:
-            if self._rls.step((ay * _SCALE, 1.0), (d - self._wheelbase * r / v) * _SCALE).valid:
+            fit = self._rls.step((ay * _SCALE, 1.0, 1.0 if ay > 0.0 else -1.0), (d - self._wheelbase * r / v) * _SCALE)
+            if fit.valid:
                 self.samples += 1
+                self._residual += (fit.error * fit.error - self._residual) / min(self.samples, self._memory)
         k = self._rls.theta[0]
-        if self.samples >= p.min_samples and k > 0.0:
+        if (self.samples >= p.min_samples and k > 0.0
+                and self._residual * self._rls.covariance[0][0] <= (p.max_std * k) ** 2):
             target = min(max(self._k_model / k, p.factor_min), p.factor_max)
             self._smooth += min(dt / p.apply_time, 1.0) * (target - self._smooth)
             if abs(self._smooth / self.factor - 1.0) >= p.resolution:
