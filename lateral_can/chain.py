@@ -2,7 +2,7 @@
 
     inputs --> EKF (beta, yaw rate, v, bank)                     2.2.1
            --> [stiffness] the cornering-stiffness factor, learnt in steady cornering;
-               it retunes the EKF's and the ABS TTC's model  (an option: docs/derivations/stiffness.md)
+               it retunes the EKF's and the ABS TTC's model  (with the ABS: docs/derivations/stiffness.md)
            --> SMO (pinion angle, rate, lumped load torque)      4.2.1
            --> path predictor (camera frames -> 100 Hz)  [cascade]
            --> TTC (path errors -> road-wheel angle)  [cascade]  5
@@ -175,8 +175,10 @@ class Chain:
         self._cut = False          # the lateral limiter cut the last tick's command: the TTC does not adapt
         self._saturated = False    # ... by its acceleration bound: the TTC's integrator holds too
         self.merge = MergePath(params.merge)
-        # the stiffness factor retunes the EKF and (if it has retune) the TTC; None: off
-        self.stiffness = StiffnessEstimator(params.stiffness, params.vehicle) if params.stiffness.enabled else None
+        # the stiffness factor retunes the EKF and the TTC, so only with a TTC that retunes (the ABS);
+        # None: off, or a TTC on its fixed model (the EKF retuned under it cost the BS and the LQR)
+        self.stiffness = (StiffnessEstimator(params.stiffness, params.vehicle)
+                          if params.stiffness.enabled and hasattr(self.ttc, "retune") else None)
         self._factor = 1.0
 
     def blocks(self) -> dict[str, Any]:

@@ -585,12 +585,14 @@ def test_a_cut_holds_the_ttc_laws_and_only_a_saturation_holds_its_slip_bias(boun
     """The ABS cascade on a 0.003 1/m curve at 20 m/s with one ISO bound so tight that it cuts most
     ticks.  After a tick the limiter cut, the curvature, vartheta and p laws hold whichever bound
     cut; the slip-bias integral runs on through a jerk clip (command jitter) and holds after an
-    acceleration cut (a saturation it would wind up on; ttc.md section 12)."""
+    acceleration cut (a saturation it would wind up on; ttc.md section 12).  Without the stiffness
+    factor, whose retune rescales vartheta_hat and p_hat with the model."""
     from lateral_can.chain import ChainInput, ChainParams
+    from lateral_can.estimation.stiffness import StiffnessParams
     tight = {"jerk": LateralLimits(max_lat_jerk=1e-6, max_lat_accel=math.inf),
              "accel": LateralLimits(max_lat_accel=0.1, max_lat_jerk=math.inf)}[bound]     # 276 of 300 cut
     bit = {"jerk": Limit.LAT_JERK, "accel": Limit.LAT_ACCEL}[bound]
-    chain = Chain(ChainParams(lateral_limits=tight))
+    chain = Chain(ChainParams(lateral_limits=tight, stiffness=StiffnessParams(enabled=False)))
     ttc = chain.ttc
     inp = ChainInput(0.06, 1.2, 20.0, 0.19, 3.0, 0.05, 0.001, 0.003, 0.0, Mode.CASCADE)
     state = lambda: (ttc.kappa_hat, ttc.vartheta_hat, ttc.p_hat, ttc.slip_bias)

@@ -224,21 +224,21 @@ def test_learned_state_is_saved_at_shutdown_and_picked_up_on_restart(tmp_path, c
     caplog.set_level(logging.INFO, "lateral_can.persistence")
     config = load_config(overrides=["controller.ttc=abs", "controller.sac=abs"])
     first = fast_run(config, Lifecycle(store=StateStore(tmp_path)), 6.0)
-    learned = {"ttc": first.chain.ttc.learned_state(), "sac": first.chain.sac.learned_state()}
+    learned = {name: getattr(first.chain, name).learned_state() for name in ("stiffness", "ttc", "sac")}
     saved = decode((tmp_path / STATE_FILE).read_bytes())["blocks"]
     assert {name: b["values"] for name, b in saved.items()} == learned
     ttc, sac = first.chain.ttc, first.chain.sac
     nominal = {"ttc": {"vartheta_hat": ttc.vartheta_nominal, "p_hat": ttc.p_nominal},
                "sac": {"phi1_hat": sac.eps.b_over_j, "p2_hat": sac.eps.inertia}}
     print(f"\nlearned in 6 s: {learned}\nnominal: {nominal}")
-    assert all(learned[b][k] != nominal[b][k] for b in learned for k in learned[b]), "the run adapted every parameter"
+    assert all(learned[b][k] != nominal[b][k] for b in nominal for k in learned[b]), "the run adapted every parameter"
 
     channel = f"test-lifecycle-restart-{os.getpid()}-{next(_n)}"
     second = Service(config, bus=can.Bus(channel, interface="virtual"), timer=ManualClock(), poll=True,
                      lifecycle=Lifecycle(store=StateStore(tmp_path)))
     second.lifecycle.start(second)
     second.close()
-    assert {"ttc": second.chain.ttc.learned_state(), "sac": second.chain.sac.learned_state()} == learned
+    assert {name: getattr(second.chain, name).learned_state() for name in learned} == learned
     assert "learned state loaded from" in caplog.text
 
 

@@ -119,7 +119,7 @@ def test_load_trace_is_the_sim_run():
 
 def test_bank_error_within_1_deg_on_13_19_and_38():
     """Target: bank error <= 1 deg on 13, 19 and 38 deg.  Measured (max from 3 s into each
-    stretch): 13 deg 0.28, 19 deg 0.30, 38 deg 0.37 deg; the other lanes (29.5-0 deg) 0.28-0.38."""
+    stretch): 13 deg 0.33, 19 deg 0.33, 38 deg 0.37 deg; the other lanes (29.5-0 deg) 0.28-0.38."""
     segments = ev.bank_segments("bank-13-19") + ev.bank_segments("bank-lanes")
     by_bank = {round(s["bank_deg"], 1): s for s in segments}
     assert {13.0, 19.0, 38.0} <= set(by_bank)

@@ -43,16 +43,18 @@ FROZEN = ["ttc.l2=inf", "ttc.l3=inf"]    # the plant-parameter laws off (ttc.md 
 
 @pytest.mark.parametrize("scenario, speed, drives", [("ttc-ramp-0.003", 10.0, 3), ("ttc-sine-0.005", 20.0, 1)])
 def test_frozen_plant_laws_keep_a_60_ms_late_eps_on_the_path_drive_after_drive(scenario, speed, drives):
-    """The car's EPS 60 ms later than the model's: the default laws drift into a cycle (measured:
-    ttc-ramp-0.003 at 10 m/s 0.059 m in one drive, 0.82 m in the third; ttc-sine-0.005 at 20 m/s
-    0.39 m); with vartheta and p frozen at nominal three drives in a row hold 0.060 / 0.045 m
-    (nothing is learnt between them).  On ttc-sine-0.005 at 10 m/s the frozen laws cycle too (0.16 m,
-    4 of 6 noise seeds) since the chain models the steering's compliance (ttc.md section 13)."""
+    """The car's EPS 60 ms later than the model's: the default laws drift (measured: ttc-ramp-0.003 at
+    10 m/s 0.059 m in one drive, a 0.82 m cycle in the third; ttc-sine-0.005 at 20 m/s 0.126 m, 0.39 m
+    without the stiffness factor); with vartheta and p frozen at nominal three drives in a row hold
+    0.060 / 0.053 m (nothing is learnt between them).  On ttc-sine-0.005 at 10 m/s the frozen laws
+    cycle too (0.16 m, 4 of 6 noise seeds) since the chain models the steering's compliance (ttc.md
+    section 13)."""
     def rms(sets, drives):
         (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [speed], ["delay+60"], overrides=sets, drives=drives)
         return run_case(case)["lat_err_rms_m"]
-    assert rms([], drives) > 0.3
-    assert rms(FROZEN, drives=3) < 0.1
+    frozen = rms(FROZEN, drives=3)
+    assert frozen < 0.1
+    assert rms([], drives) > 2.0 * frozen
 
 
 def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():

@@ -126,10 +126,12 @@ def test_retune_keeps_what_the_abs_learnt_beyond_the_model():
 
 
 def test_the_chain_retunes_the_ekf_and_the_ttc_and_a_reset_restores_the_model():
-    """Off (the default) the chain has no stiffness block.  On, steady cornering of a car 1.6x as stiff
-    as the model moves the EKF's and the ABS's model to it; Chain.reset() goes back to the model."""
-    assert "stiffness" not in Chain().blocks()
-    chain = Chain(ChainParams(stiffness=StiffnessParams(enabled=True)))
+    """On by default with the ABS TTC; with a TTC that keeps its model (the BS) or switched off the chain
+    has no stiffness block.  Steady cornering of a car 1.6x as stiff as the model moves the EKF's and the
+    ABS's model to it; Chain.reset() goes back to the model."""
+    assert "stiffness" in Chain().blocks() and "stiffness" not in Chain(ChainParams(ttc="bs")).blocks()
+    assert "stiffness" not in Chain(ChainParams(stiffness=StiffnessParams(enabled=False))).blocks()
+    chain = Chain()
     p0 = chain.ttc.p_nominal
     for r, a_y, delta, v in cornering(scaled(MODEL, 1.6), seconds=30.0, bank_deg=0.0):
         theta = (delta + MODEL.steer_compliance * a_y) * MODEL.steering_ratio      # the model's compliant gear
@@ -178,7 +180,7 @@ def test_a_saved_factor_retunes_the_chain_before_the_ttc_loads_its_state():
     assert notes == [] and loaded == {"stiffness": {"factor": 0.55}, "ttc": chain.ttc.learned_state()}
     assert (fresh.ttc.vartheta_hat, fresh.ttc.p_hat) == (chain.ttc.vartheta_hat, chain.ttc.p_hat)
     assert fresh.ekf.vehicle == chain.ekf.vehicle and fresh.ttc.p_nominal == chain.ttc.p_nominal
-    off = Chain()                      # the option off: the factor is not loaded, the TTC clips to its bounds
+    off = Chain(ChainParams(stiffness=StiffnessParams(enabled=False)))   # off: the factor is not loaded, the TTC clips
     loaded, notes = import_chain(off, decode(encode(saved)))
     assert set(loaded) == {"ttc"} and off.ttc.p_hat == off.ttc._p_hi < chain.ttc.p_hat
 
@@ -202,13 +204,13 @@ def test_a_reloaded_ttc_is_built_on_the_retuned_model_with_the_old_estimates():
                                                            ("ttc-sine-0.005", "model-30", 1.3)])
 def test_the_factor_takes_most_of_a_model_mismatch_at_20_m_s(scenario, perturbation, bound):
     """`lateral-can compare` at 20 m/s, ABS + VG SMC: lateral RMS over the same case nominal without
-    the option 2.40 / 1.60x, with it (each against its own nominal) 1.28 / 1.21x (measured)."""
+    the factor 2.19 / 1.65x, with it (the default; each against its own nominal) 1.21 / 1.27x (measured)."""
     def rms(pert, sets):
         (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [20.0], [pert], overrides=sets)
         return run_case(case)["lat_err_rms_m"]
-    on = ["stiffness.enabled=true"]
-    assert rms(perturbation, on) <= bound * rms("nominal", on)
-    assert rms(perturbation, []) > 1.3 * rms("nominal", [])
+    off = ["stiffness.enabled=false"]
+    assert rms(perturbation, []) <= bound * rms("nominal", [])
+    assert rms(perturbation, off) > 1.5 * rms("nominal", off)
 
 
 def test_a_long_held_curve_leaves_the_factor_of_the_nominal_car_at_one():
@@ -235,6 +237,6 @@ def test_alternating_curves_too_gentle_to_tell_the_gears_offset_from_understeer_
 
 def _factor(scenario, speed, seconds, sets=()):
     (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [speed], ["nominal"],
-                          overrides=["stiffness.enabled=true", *sets])
+                          overrides=list(sets))
     result = sim.run(dict(case.spec, duration=seconds), case.sim_config())
     return result.learned["blocks"]["stiffness"]["values"]["factor"]

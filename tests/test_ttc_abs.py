@@ -340,9 +340,11 @@ def test_a_long_drive_on_a_wrong_model_does_not_drift_into_a_limit_cycle(scenari
     """Two minutes at 10 m/s, the controller's model 30 % off (compare's `model+30`), ABS + VG SMC on
     the emulated car: without the leakage p_hat creeps up on the EPS lag (1.06x nominal after 30 s)
     until the cascade cycles, 5.9 / 12.1 m off the path; with it the error stays within 1.5 / 2.0 cm
-    (measured; ttc.md section 14)."""
+    (measured; ttc.md section 14).  Without the stiffness factor (on by default), so that the laws
+    alone are tested."""
     def worst(leakage: float) -> float:
-        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [10.0], ["model+30"], overrides=[f"ttc.leakage={leakage}"])
+        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [10.0], ["model+30"],
+                              overrides=[f"ttc.leakage={leakage}", "stiffness.enabled=false"])
         return sim.run(dict(case.spec, duration=120.0), case.sim_config()).metrics["lat_err_max_m"]
     assert worst(0.0) > 1.0
     assert worst(ABSParams().leakage) < 0.03
@@ -352,10 +354,11 @@ def test_drive_after_drive_on_a_wrong_model_p_hat_stays_near_nominal():
     """Each curve entry pushes p_hat up (+5 % a drive at 30 m/s with `model+30`); saved and loaded
     at every restart, with a leak of 0.05 1/s it ratchets to 1.19x nominal over six 20 s drives and
     the sixth ends 0.074 m RMS off the path (0.21 m peak; 0.040 m the first); with the default it
-    holds 1.03x and 0.038 m (measured; ttc.md section 14)."""
+    holds 1.03x and 0.038 m (measured, without the stiffness factor; ttc.md section 14)."""
     def sixth(leakage: float) -> tuple[float, float]:
         """p_hat over nominal after the sixth drive, and that drive's lateral RMS."""
-        (case,) = build_cases([_RAMP], ["abs"], ["vg_smc"], [30.0], ["model+30"], overrides=[f"ttc.leakage={leakage}"])
+        (case,) = build_cases([_RAMP], ["abs"], ["vg_smc"], [30.0], ["model+30"],
+                              overrides=[f"ttc.leakage={leakage}", "stiffness.enabled=false"])
         learned = None
         for _ in range(6):
             result = sim.run(case.spec, case.sim_config(), learned)

@@ -1,4 +1,4 @@
-"""Online cornering-stiffness factor of the controller's vehicle model (an option, off by default).
+"""Online cornering-stiffness factor of the controller's vehicle model (on with the ABS TTC).
 
 A model off in mass, yaw inertia or tyre grip is, in the bicycle model (2.10), off in C/m and
 C/Iz; a heavier car on less grip (and its opposite) moves both by one factor x, the "stiffness
@@ -42,7 +42,8 @@ _SCALE = 100.0      # regression on delta*100 and a_y*100 (K_us ~ 0.003 rad/(m/s
 
 @dataclass(frozen=True)
 class StiffnessParams(FrozenParams):
-    enabled: bool = False           # the chain retunes the ABS TTC and the EKF from the factor
+    enabled: bool = True            # the chain retunes the EKF and the TTC from the factor, with a TTC that
+                                    #   retunes (the ABS); the others keep the configured model
     filter_time: float = 0.5        # s, first-order prefilter of r, a_y, delta and v
     forgetting: float = 0.9999      # RLS lambda (memory about 100 s of gated samples: a held curve has one
                                     #   a_y, which does not tell K_us from c; 0.998 wandered 25 % in 80 s)
