@@ -71,6 +71,11 @@ def test_path_error_signs():
 def test_parameters_are_validated():
     with pytest.raises(ValueError, match="vehicle.mass"):
         VehicleParams(mass=-1.0)
+    for bad in (-1e-4, math.inf, math.nan):
+        with pytest.raises(ValueError, match="vehicle.steer_compliance"):
+            VehicleParams(steer_compliance=bad)
+    rigid = VehicleParams(steer_compliance=0.0)
+    assert rigid.steer_gradient() == rigid.understeer_gradient()
     with pytest.raises(ValueError, match="eps.inertia"):
         eps.EpsParams(inertia=0.0)
     with pytest.raises(ValueError, match="eps.friction"):
