@@ -106,6 +106,10 @@ class RecursiveLeastSquares:
         p = self._p
         return math.fsum(p[i] for i in self._diag)
 
+    def variance(self, i: int) -> float:
+        """P[i][i]: alpha_hat[i]'s variance over the noise variance (no copy of P)."""
+        return self._p[self._diag[i]]
+
     def load(self, theta: Sequence[float], covariance: Sequence[Sequence[float]], count: int = 0) -> None:
         """Restore a saved state (e.g. from a parameter file); ValueError on a malformed one."""
         n = self._n

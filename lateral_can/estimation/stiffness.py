@@ -138,7 +138,7 @@ class StiffnessEstimator:
                 self._residual += (fit.error * fit.error - self._residual) / min(self.samples, self._memory)
         k = self._rls.theta[0]
         if (self.samples >= p.min_samples and k > 0.0
-                and self._residual * self._rls.covariance[0][0] <= (p.max_std * k) ** 2):
+                and self._residual * self._rls.variance(0) <= (p.max_std * k) ** 2):
             target = min(max(self._k_model / k, p.factor_min), p.factor_max)
             self._smooth += min(dt / p.apply_time, 1.0) * (target - self._smooth)
             if abs(self._smooth / self.factor - 1.0) >= p.resolution:
