@@ -13,6 +13,7 @@ from lateral_can.chain import SACS, TTCS, Chain, ChainInput, ChainParams, Mode
 from lateral_can.control.interfaces import SACInput, SteeringObservation, TTCInput
 from lateral_can.estimation.ekf import LateralEkf
 from lateral_can.estimation.smo import SlidingModeObserver
+from lateral_can.estimation.stiffness import StiffnessEstimator
 
 DT = 0.01
 
@@ -49,7 +50,7 @@ CHAINS = (("abs", "vg_smc"), ("bs", "vg_smc"), ("abs", "abs"), ("lqr", "pid"))
 
 def step_calls() -> dict[str, object]:
     """Block name -> a call of no arguments stepping it once on the next of _inputs() (cycled):
-    `chain <ttc>+<sac>` for CHAINS, `ekf`, `smo`, `ttc <name>`, `sac <name>`."""
+    `chain <ttc>+<sac>` for CHAINS, `ekf`, `smo`, `stiffness`, `ttc <name>`, `sac <name>`."""
     inputs = _inputs()
     calls = {}
     for ttc, sac in CHAINS:
@@ -58,6 +59,9 @@ def step_calls() -> dict[str, object]:
     ekf, smo = LateralEkf(), SlidingModeObserver()
     calls["ekf"] = _cycle(lambda x: ekf.step(DT, x.yaw_rate, x.lat_accel, x.speed, x.steer_angle / 15.0), inputs)
     calls["smo"] = _cycle(lambda x: smo.step(DT, x.steer_angle, x.torque_applied), inputs)
+    stiffness = StiffnessEstimator()
+    calls["stiffness"] = _cycle(lambda x: stiffness.step(DT, x.yaw_rate, x.lat_accel, x.steer_angle / 15.0, x.speed),
+                                inputs)
     ttc_items = [TTCInput(x.e_y, x.e_psi, x.kappa, x.kappa_rate, x.speed, x.yaw_rate, 0.001, x.steer_angle / 15.0)
                  for x in inputs]
     for name in sorted(TTCS):
@@ -89,6 +93,10 @@ def test_ekf_step(benchmark, calls):
 
 def test_smo_step(benchmark, calls):
     benchmark(calls["smo"])
+
+
+def test_stiffness_step(benchmark, calls):
+    benchmark(calls["stiffness"])
 
 
 @pytest.mark.parametrize("name", sorted(TTCS))

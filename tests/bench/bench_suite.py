@@ -5,7 +5,7 @@ checked against the recorded figures (not part of the default test run, nor of C
 
 Figures (medians; the scripts beside this one do the measuring):
 
-- chain step cost per block (bench_chain.step_calls: EKF, SMO, each TTC and SAC, four chains):
+- chain step cost per block (bench_chain.step_calls: EKF, SMO, stiffness, each TTC and SAC, four chains):
   median over 7 repeats of the mean over 2000 calls, µs;
 - the service in real time on python-can's virtual bus (bench_service.measure, timerfd where
   available, ttc-sine-0.005) for S seconds idle and S seconds with one CPU-bound process
