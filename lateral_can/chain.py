@@ -221,11 +221,11 @@ class Chain:
             self._retune(self.stiffness.factor)
 
     def _retune(self, factor: float) -> None:
-        """The EKF and the TTC on the model with its cornering stiffnesses times factor."""
+        """The EKF and the TTC on the model with its cornering stiffnesses times factor (the chain
+        has a stiffness block only with a TTC that retunes)."""
         vehicle = scaled(self.params.vehicle, factor)
         self.ekf.retune(vehicle)
-        if hasattr(self.ttc, "retune"):
-            self.ttc.retune(vehicle)
+        self.ttc.retune(vehicle)
         self._factor = factor
 
     def step(self, dt: float, inp: ChainInput, adapt: bool = True) -> ChainOutput:
