@@ -12,6 +12,7 @@ from core_loop import SensorParams, SimConfig, run
 from core_plant import PlantParams
 
 from lateral_can.chain import TTCS, ChainParams
+from lateral_can.estimation.stiffness import StiffnessParams
 from lateral_can.models.vehicle import VehicleParams
 from lateral_can.scenarios import load
 from lateral_can.sim import failed_criteria
@@ -51,9 +52,11 @@ def test_steering_settles_without_noise(ttc, friction, ptp_max):
     defaults cycled at about 2.5 Hz, +-3 deg at the wheel).  What remains with the ABS is
     friction hunting: the curvature adaptation integrates the stick-slip of the 1 N m Coulomb
     friction into a 1.5 Hz cycle of about +-0.6 deg at the steering wheel (e_y about 2 mm);
-    without friction it is gone."""
+    without friction it is gone.  The cascade's own cycle, so without the stiffness factor: each of
+    its 0.2 % steps retunes the model and kicks the wheel by about 0.03 deg (measured)."""
     plant = PlantParams(eps=dataclasses.replace(PlantParams().eps, friction=friction))
-    r = sim(RAMP, ttc, sensors=QUIET, plant=plant)
+    chain = ChainParams(ttc=ttc, sac="vg_smc", stiffness=StiffnessParams(enabled=False))
+    r = run(RAMP, SimConfig(chain=chain, sensors=QUIET, plant=plant))
     late = r.trace["t"] >= 12.0
     assert np.ptp(r.trace["theta"][late]) * 180.0 / math.pi <= ptp_max
     assert r.metrics["torque_tv_nm_per_s"] <= 15.0

@@ -135,14 +135,14 @@ def test_bank_error_within_1_deg_on_13_19_and_38():
 def test_abs_curvature_estimate_within_5_percent_in_4_s():
     """Target: the ABS curvature estimate within 5 % in <= 4 s.  Measured on the seed's ramp to
     0.003 1/m at 20 m/s: it enters the band at the ramp's end but leaves it until 13.1 s
-    later; from 4 s on the error is 2.7 % on average and 9.8 % at worst."""
+    later; from 4 s on the error is 2.8 % on average and 9.9 % at worst."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
     assert seg["converged_s"] <= 4.0
 
 
 def test_abs_curvature_estimate_on_average_and_where_it_fails():
     """What the estimate does meet, and the 9 m/s lane of bank-lanes: from 4 s into the seed's
-    ramp the mean error is 2.7 % (last second 2.4 %); 5.1 / 3.9 % while the chain did not model
+    ramp the mean error is 2.8 % (last second 2.4 %); 5.1 / 3.9 % while the chain did not model
     the steering's compliance (models/vehicle.py) and the leak of p_hat (ttc.md section 14) left
     kappa_hat to take up the gear's give; in the 40 and 35.8 m/s lanes 5.7 and 5.1 %; at 8.9 m/s
     the cascade no longer hunts (the scheduled heading reference, ttc.md section 11) and the
@@ -158,10 +158,10 @@ def test_abs_curvature_estimate_on_average_and_where_it_fails():
 
 def test_curvature_tracking_converges_and_the_yaw_rate_jitters_above_v_kappa():
     """The seed (5.2.2, 5.3.2): the errors converge at constant curvature and the yaw rate does
-    not exceed v*kappa.  Measured: ramp 0.003 lateral error 0.015 m max, 0.005 m in the last
-    second; ramp 0.001 0.018 / 0.007 m.  The yaw rate does exceed v*kappa, by the cascade's
-    steering jitter: peaks 0.0745 / 0.060, 0.038 / 0.025 rad/s (true yaw rate; sine 0.005:
-    0.091 / 0.075)."""
+    not exceed v*kappa.  Measured: ramp 0.003 lateral error 0.015 m max, 0.006 m in the last
+    second; ramp 0.001 0.017 / 0.008 m.  The yaw rate does exceed v*kappa, by the cascade's
+    steering jitter: peaks 0.077 / 0.060, 0.040 / 0.025 rad/s (true yaw rate; sine 0.005:
+    0.092 / 0.075)."""
     for name, final in (("ttc-ramp-0.003", 0.01), ("ttc-ramp-0.001", 0.015)):
         c = ev.curvature_tracking(name)
         assert c["lat_err_final_m"] <= final and c["lat_err_max_m"] <= 0.05, name

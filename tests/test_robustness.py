@@ -41,20 +41,21 @@ def test_model_mismatch_stays_on_the_path(nominal, scenario, speed, perturbation
 FROZEN = ["ttc.l2=inf", "ttc.l3=inf"]    # the plant-parameter laws off (ttc.md section 13)
 
 
-@pytest.mark.parametrize("scenario, speed, drives", [("ttc-ramp-0.003", 10.0, 3), ("ttc-sine-0.005", 20.0, 1)])
-def test_frozen_plant_laws_keep_a_60_ms_late_eps_on_the_path_drive_after_drive(scenario, speed, drives):
-    """The car's EPS 60 ms later than the model's: the default laws drift (measured: ttc-ramp-0.003 at
-    10 m/s 0.059 m in one drive, a 0.82 m cycle in the third; ttc-sine-0.005 at 20 m/s 0.126 m, 0.39 m
-    without the stiffness factor); with vartheta and p frozen at nominal three drives in a row hold
-    0.060 / 0.053 m (nothing is learnt between them).  On ttc-sine-0.005 at 10 m/s the frozen laws
-    cycle too (0.16 m, 4 of 6 noise seeds) since the chain models the steering's compliance (ttc.md
-    section 13)."""
+def test_frozen_plant_laws_keep_a_60_ms_late_eps_on_the_path_drive_after_drive():
+    """The car's EPS 60 ms later than the model's, ttc-ramp-0.003 at 10 m/s: the default laws drift
+    (the case's third drive 0.86 m; noise seeds 0-5, three drives each: 0.23-1.00 m, every seed
+    cycling by the second drive); with vartheta and p frozen at nominal the third drive holds 0.068 m
+    (seeds 0-5: median 0.066 m, but 0.26-0.45 m in four of the 18 drives, seeds 2, 4 and 5).  +60 ms
+    is the edge of the cascade's margin: on ttc-sine-0.005 at 20 m/s neither holds on every seed
+    (frozen laws without the stiffness factor cycle on 2 of 6 seeds, with it each seed in at least one
+    of three drives; ttc.md section 13), so that case, which held on the sweep's seed, is no test."""
     def rms(sets, drives):
-        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [speed], ["delay+60"], overrides=sets, drives=drives)
+        (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [10.0], ["delay+60"], overrides=sets,
+                              drives=drives)
         return run_case(case)["lat_err_rms_m"]
     frozen = rms(FROZEN, drives=3)
     assert frozen < 0.1
-    assert rms([], drives) > 2.0 * frozen
+    assert rms([], 3) > 2.0 * frozen
 
 
 def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():

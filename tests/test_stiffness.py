@@ -45,6 +45,43 @@ def test_the_factor_of_a_car_whose_tyres_differ_from_the_model(x):
     assert est.factor == pytest.approx(x, rel=0.03)
 
 
+def bicycle(car, v=30.0, seconds=60.0):
+    """(yaw_rate, lat_accel, delta, v) of the linear bicycle model (2.10) of `car` steered around a
+    curve, delta swung with a 6 s period (steady-state a_y 1.0-2.6 m/s^2, r' up to 0.03 rad/s^2),
+    integrated at 1 ms, the first 5 s (the start from rest) left out; no noise."""
+    c, sub = car.coefficients(), 10
+    beta = r = 0.0
+    gain = car.wheelbase / v / v + car.understeer_gradient()
+    for i in range(int(seconds / DT)):
+        delta = gain * (1.8 + 0.8 * math.sin(2 * math.pi * i * DT / 6.0))
+        for _ in range(sub):
+            d_beta = c.a11 / v * beta + (c.a12 / v / v - 1.0) * r + c.b1 / v * delta
+            d_r = c.a21 * beta + c.a22 / v * r + c.b2 * delta
+            a_y = v * (d_beta + r)
+            beta, r = beta + DT / sub * d_beta, r + DT / sub * d_r
+        if i * DT >= 5.0:
+            yield r, a_y, delta, v
+
+
+def test_the_yaw_term_makes_the_regression_hold_through_the_transient():
+    """On the linear bicycle model swinging through a curve at 30 m/s the regression with K_r*r'
+    finds K_us within 0.5 % and K_r = (Iz/L)*(1/Cf + 1/Cr) within 5 % (the 10 ms samples' half-tick
+    lag), the factor within 1 % of the car's 0.7; the steady-state relation alone, fitted to the same
+    samples, reads the transient as 3.5 % less understeer (measured)."""
+    car = scaled(MODEL, 0.7)
+    samples = list(bicycle(car))
+    est = StiffnessEstimator(StiffnessParams(), MODEL)
+    for sample in samples:
+        est.step(DT, *sample)
+    k_us, k_r = car.understeer_gradient(), car.yaw_inertia * (1.0 / car.cf + 1.0 / car.cr) / car.wheelbase
+    assert est.understeer == pytest.approx(k_us, rel=0.005)
+    assert est.yaw_term == pytest.approx(k_r, rel=0.05)
+    assert est.factor == pytest.approx(0.7, rel=0.01)
+    r, a_y, delta, v = np.array(samples).T
+    steady = np.linalg.lstsq(np.c_[a_y, np.ones_like(a_y)], delta - car.wheelbase * r / v, rcond=None)[0][0]
+    assert steady < 0.98 * k_us
+
+
 def test_no_sample_below_the_gates_and_bad_input_changes_nothing():
     car = scaled(MODEL, 1.6)
     for params, samples in ((StiffnessParams(min_lat_accel=3.0), cornering(car)),   # a_y <= 2.6
@@ -213,25 +250,38 @@ def test_the_factor_takes_most_of_a_model_mismatch_at_20_m_s(scenario, perturbat
     assert rms(perturbation, off) > 1.5 * rms("nominal", off)
 
 
+def test_a_curves_entry_teaches_the_factor_at_30_m_s():
+    """ttc-ramp-0.003 at 30 m/s, ABS + VG SMC, the model 30 % off (`model+30`): the 4 s ramp into the
+    curve has r' = 0.0225 rad/s^2, which the yaw term lets into the regression, so the factor has
+    moved before the curve; lateral RMS over nominal 1.16x (measured).  Kept to quasi-steady samples
+    (max_yaw_accel 0.02 rad/s^2, the gate before the yaw term) it learns only in the curve: 1.70x."""
+    def rms(pert, sets):
+        (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [30.0], [pert], overrides=sets)
+        return run_case(case)["lat_err_rms_m"]
+    assert rms("model+30", []) <= 1.25 * rms("nominal", [])
+    steady = ["stiffness.max_yaw_accel=0.02"]
+    assert rms("model+30", steady) > 1.5 * rms("nominal", steady)
+
+
 def test_a_long_held_curve_leaves_the_factor_of_the_nominal_car_at_one():
     """Two minutes in ttc-ramp-0.003's curve at 30 m/s on the nominal car: one a_y, which does not
-    tell K_us from the offsets, so with a short memory the estimate wanders along that line
-    (forgetting 0.998, about 5 s: the factor ends 0.956; with the regression of before, a_y and an
-    offset only, 0.75 after 80 s and 0.89 at the end, the lateral RMS 0.0153 m against 0.0100 m
-    without the option); with the default's 100 s it ends 0.99 (measured)."""
+    tell K_us from the offsets.  Without the yaw term the estimate wandered along that line with a
+    short memory (forgetting 0.998, about 5 s: the factor ended 0.956; with a_y and an offset only,
+    0.75 after 80 s); with it the factor ends 0.980 with the default's 100 s and with 0.998 alike
+    (measured)."""
     assert StiffnessParams().forgetting == 0.9999
-    assert _factor("ttc-ramp-0.003", 30.0, 120.0) == pytest.approx(1.0, abs=0.02)
-    assert _factor("ttc-ramp-0.003", 30.0, 120.0, ["stiffness.forgetting=0.998"]) < 0.97
+    assert _factor("ttc-ramp-0.003", 30.0, 120.0) == pytest.approx(1.0, abs=0.025)
+    assert _factor("ttc-ramp-0.003", 30.0, 120.0, ["stiffness.forgetting=0.998"]) == pytest.approx(1.0, abs=0.025)
 
 
 def test_alternating_curves_too_gentle_to_tell_the_gears_offset_from_understeer_leave_the_factor():
     """A minute of ttc-sine-0.005 at 10 m/s on the nominal car: its 0.5 m/s^2 peaks only just pass the
     gate, so the samples sit at one |a_y| each side and the gear's load-side offset (backlash and
     friction, changing sign with a_y) cannot be told from understeer.  K_us_hat's standard error stays
-    above 5 % of it and the factor stays 1; without the gate it read 0.61 (measured).  At 20 m/s the
-    sine's a_y spreads to 2 m/s^2 and the factor is the car's within 3 %."""
+    above 5 % of it and the factor stays 1; without the gate it reads 0.86 (0.61 before the yaw term;
+    measured).  At 20 m/s the sine's a_y spreads to 2 m/s^2 and the factor is the car's within 3 %."""
     assert _factor("ttc-sine-0.005", 10.0, 60.0) == 1.0
-    assert _factor("ttc-sine-0.005", 10.0, 60.0, ["stiffness.max_std=1e6"]) < 0.7
+    assert _factor("ttc-sine-0.005", 10.0, 60.0, ["stiffness.max_std=1e6"]) < 0.9
     assert _factor("ttc-sine-0.005", 20.0, 60.0) == pytest.approx(1.0, abs=0.03)
 
 

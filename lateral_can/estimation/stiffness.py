@@ -2,16 +2,23 @@
 
 A model off in mass, yaw inertia or tyre grip is, in the bicycle model (2.10), off in C/m and
 C/Iz; a heavier car on less grip (and its opposite) moves both by one factor x, the "stiffness
-factor" openpilot's paramsd learns against its bicycle model.  The steady state (5.34 corrected,
-with the bank: feedforward.SteadyStateGains) gives it from the sensors alone:
+factor" openpilot's paramsd learns against its bicycle model.  The axle forces of (2.10),
+m*a_y = Fyf + Fyr and Iz*r' = lf*Fyf - lr*Fyr, over the slip angles Fyf/Cf = delta - beta - lf*r/v
+and Fyr/Cr = lr*r/v - beta give it from the sensors alone, beta eliminated (5.34 corrected and
+extended to the transient; with a bank the tyres carry the accelerometer's felt acceleration):
 
-    delta = L*r/v + K_us*a_y + c + b*sign(a_y)    (a_y the accelerometer's felt acceleration, so
-                                                   the bank drops out; c a steering-angle offset,
-                                                   b the gear's load-side offset: backlash, friction)
+    delta = L*r/v + K_us*a_y + K_r*r' + c + b*sign(a_y)
+            K_us = (m/L)*(lr/Cf - lf/Cr),  K_r = (Iz/L)*(1/Cf + 1/Cr)
+            (c a steering-angle offset, b the gear's load-side offset: backlash, friction)
 
-and K_us = (m/L)*(lr/Cf - lf/Cr) scales as 1/x when Cf and Cr do, so x = K_us(model)/K_us_hat.
-RLS (rls.py, forgetting 0.9999) on low-passed r, a_y, delta and v, only in quasi-steady cornering
-(|a_y| >= min_lat_accel, |r'| <= max_yaw_accel, v >= min_speed).  Below about 0.5 m/s^2 the
+K_us scales as 1/x when Cf and Cr do, so x = K_us(model)/K_us_hat.  The K_r*r' term lets a
+curve's entry in (ttc-ramp-0.003 at 30 m/s: r' = 0.0225 rad/s^2, K_r*r' 4-8 % of K_us*a_y): without
+it the regression read the entry as understeer and had to wait for the curve itself
+(docs/derivations/stiffness.md).  RLS (rls.py, forgetting 0.9999) on low-passed r, r', a_y, delta
+and v (one filter: the relation is linear, so it holds between the filtered signals), only where
+the car corners (|a_y| >= min_lat_accel, v >= min_speed) and not in a fast transient
+(|r'| <= max_yaw_accel: the relation is the linear tyres', whose limits and lag a real car's
+fast transients show first).  Below about 0.5 m/s^2 the
 0.9 deg of steering-wheel angle the understeer takes is within the gear's friction and backlash
 and the estimate is unusable (docs/derivations/stiffness.md).  The factor follows K_us_hat only
 while its standard error sqrt(s2*P00) (s2 the a-priori error's running mean square) is below
@@ -48,7 +55,7 @@ class StiffnessParams(FrozenParams):
     forgetting: float = 0.9999      # RLS lambda (memory about 100 s of gated samples: a held curve has one
                                     #   a_y, which does not tell K_us from c; 0.998 wandered 25 % in 80 s)
     min_lat_accel: float = 0.5      # m/s^2, |a_y| below: no sample
-    max_yaw_accel: float = 0.02     # rad/s^2, |r'| above (prefiltered): no sample
+    max_yaw_accel: float = 0.2      # rad/s^2, |r'| above (prefiltered): no sample
     min_speed: float = 5.0          # m/s
     min_samples: int = 100          # gated samples before the factor leaves 1
     max_std: float = 0.05           # the factor follows K_us_hat only while its standard error is below
@@ -89,7 +96,7 @@ class StiffnessEstimator:
         self._memory = 1.0 / (1.0 - params.forgetting) if params.forgetting < 1.0 else math.inf
         if not self._k_model > 0.0:
             raise ValueError("stiffness: the vehicle model must understeer (K_us > 0)")
-        self._rls = RecursiveLeastSquares(RlsParams(n=3, forgetting=params.forgetting, initial_covariance=100.0))
+        self._rls = RecursiveLeastSquares(RlsParams(n=4, forgetting=params.forgetting, initial_covariance=100.0))
         self.reset()
 
     def reset(self) -> None:
@@ -104,6 +111,11 @@ class StiffnessEstimator:
     def understeer(self) -> float:
         """K_us_hat, rad/(m/s^2) at the road wheels (NaN before min_samples)."""
         return self._rls.theta[0] if self.samples >= self.params.min_samples else math.nan
+
+    @property
+    def yaw_term(self) -> float:
+        """K_r_hat, s: road-wheel angle per rad/s^2 of yaw acceleration (NaN before min_samples)."""
+        return self._rls.theta[3] if self.samples >= self.params.min_samples else math.nan
 
     def learned_state(self) -> dict[str, float]:
         """The applied factor (the regression's samples are the last drive's, not learned state)."""
@@ -131,8 +143,10 @@ class StiffnessEstimator:
         d = f[2] + a * (delta - f[2])
         v = f[3] + a * (speed - f[3])
         self._f = (r, ay, d, v)
-        if abs(ay) >= p.min_lat_accel and abs(r - f[0]) <= p.max_yaw_accel * dt:
-            fit = self._rls.step((ay * _SCALE, 1.0, 1.0 if ay > 0.0 else -1.0), (d - self._wheelbase * r / v) * _SCALE)
+        yaw_accel = (r - f[0]) / dt
+        if abs(ay) >= p.min_lat_accel and abs(yaw_accel) <= p.max_yaw_accel:
+            fit = self._rls.step((ay * _SCALE, 1.0, 1.0 if ay > 0.0 else -1.0, yaw_accel * _SCALE),
+                                 (d - self._wheelbase * r / v) * _SCALE)
             if fit.valid:
                 self.samples += 1
                 self._residual += (fit.error * fit.error - self._residual) / min(self.samples, self._memory)
