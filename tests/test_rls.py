@@ -23,6 +23,7 @@ def test_noise_free_data_is_recovered_exactly():
     assert np.max(np.abs(np.array(r.theta) - alpha)) < 1e-8
     assert r.count == 200
     assert [r.variance(i) for i in range(3)] == [r.covariance[i][i] for i in range(3)]
+    assert [r.estimate(i) for i in range(3)] == list(r.theta)
 
 
 def test_matches_batch_least_squares_with_noise():

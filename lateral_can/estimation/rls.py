@@ -110,6 +110,10 @@ class RecursiveLeastSquares:
         """P[i][i]: alpha_hat[i]'s variance over the noise variance (no copy of P)."""
         return self._p[self._diag[i]]
 
+    def estimate(self, i: int) -> float:
+        """alpha_hat[i] (no copy of the estimate)."""
+        return self._theta[i]
+
     def load(self, theta: Sequence[float], covariance: Sequence[Sequence[float]], count: int = 0) -> None:
         """Restore a saved state (e.g. from a parameter file); ValueError on a malformed one."""
         n = self._n

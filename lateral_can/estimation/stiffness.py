@@ -110,12 +110,12 @@ class StiffnessEstimator:
     @property
     def understeer(self) -> float:
         """K_us_hat, rad/(m/s^2) at the road wheels (NaN before min_samples)."""
-        return self._rls.theta[0] if self.samples >= self.params.min_samples else math.nan
+        return self._rls.estimate(0) if self.samples >= self.params.min_samples else math.nan
 
     @property
     def yaw_term(self) -> float:
         """K_r_hat, s: road-wheel angle per rad/s^2 of yaw acceleration (NaN before min_samples)."""
-        return self._rls.theta[3] if self.samples >= self.params.min_samples else math.nan
+        return self._rls.estimate(3) if self.samples >= self.params.min_samples else math.nan
 
     def learned_state(self) -> dict[str, float]:
         """The applied factor (the regression's samples are the last drive's, not learned state)."""
@@ -150,7 +150,7 @@ class StiffnessEstimator:
             if fit.valid:
                 self.samples += 1
                 self._residual += (fit.error * fit.error - self._residual) / min(self.samples, self._memory)
-        k = self._rls.theta[0]
+        k = self._rls.estimate(0)
         if (self.samples >= p.min_samples and k > 0.0
                 and self._residual * self._rls.variance(0) <= (p.max_std * k) ** 2):
             target = min(max(self._k_model / k, p.factor_min), p.factor_max)
