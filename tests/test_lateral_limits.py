@@ -512,7 +512,7 @@ def test_raw_ttc_command_is_cut_by_the_per_tick_jerk_limit(cascade_runs):
 
 
 @pytest.mark.slow
-def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_reference_it_does_not():
+def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_reference_it_does_not(request):
     """bank-13-19: the limiter before the reference filter (inside the TTC's loop, which does not know its
     command was cut) drives a growing oscillation, 14.7 m off the path; behind the filter it costs 2 mm
     (0.067 against 0.065 m without the limiter; measured).
@@ -520,8 +520,7 @@ def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_r
     compiled build it runs itself from the source (LATERAL_CAN_PURE=1) in a subprocess."""
     if not os.environ.get("LATERAL_CAN_PURE"):
         done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "slow",
-                               f"{__file__}::test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_"
-                               "shaped_reference_it_does_not"],
+                               f"{__file__}::{request.node.name}"],
                               env={**os.environ, "LATERAL_CAN_PURE": "1"}, capture_output=True, text=True)
         assert done.returncode == 0, done.stdout[-3000:]
         return

@@ -242,12 +242,9 @@ def test_a_reloaded_ttc_is_built_on_the_retuned_model_with_the_old_estimates():
 def test_the_factor_takes_most_of_a_model_mismatch_at_20_m_s(scenario, perturbation, bound):
     """`lateral-can compare` at 20 m/s, ABS + VG SMC: lateral RMS over the same case nominal without
     the factor 2.19 / 1.65x, with it (the default; each against its own nominal) 1.21 / 1.27x (measured)."""
-    def rms(pert, sets):
-        (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [20.0], [pert], overrides=sets)
-        return run_case(case)["lat_err_rms_m"]
     off = ["stiffness.enabled=false"]
-    assert rms(perturbation, []) <= bound * rms("nominal", [])
-    assert rms(perturbation, off) > 1.5 * rms("nominal", off)
+    assert _rms(scenario, 20.0, perturbation) <= bound * _rms(scenario, 20.0, "nominal")
+    assert _rms(scenario, 20.0, perturbation, off) > 1.5 * _rms(scenario, 20.0, "nominal", off)
 
 
 def test_a_curves_entry_teaches_the_factor_at_30_m_s():
@@ -255,12 +252,9 @@ def test_a_curves_entry_teaches_the_factor_at_30_m_s():
     curve has r' = 0.0225 rad/s^2, which the yaw term lets into the regression, so the factor has
     moved before the curve; lateral RMS over nominal 1.16x (measured).  Kept to quasi-steady samples
     (max_yaw_accel 0.02 rad/s^2, the gate before the yaw term) it learns only in the curve: 1.70x."""
-    def rms(pert, sets):
-        (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [30.0], [pert], overrides=sets)
-        return run_case(case)["lat_err_rms_m"]
-    assert rms("model+30", []) <= 1.25 * rms("nominal", [])
+    assert _rms("ttc-ramp-0.003", 30.0, "model+30") <= 1.25 * _rms("ttc-ramp-0.003", 30.0, "nominal")
     steady = ["stiffness.max_yaw_accel=0.02"]
-    assert rms("model+30", steady) > 1.5 * rms("nominal", steady)
+    assert _rms("ttc-ramp-0.003", 30.0, "model+30", steady) > 1.5 * _rms("ttc-ramp-0.003", 30.0, "nominal", steady)
 
 
 def test_a_long_held_curve_leaves_the_factor_of_the_nominal_car_at_one():
@@ -285,8 +279,17 @@ def test_alternating_curves_too_gentle_to_tell_the_gears_offset_from_understeer_
     assert _factor("ttc-sine-0.005", 20.0, 60.0) == pytest.approx(1.0, abs=0.03)
 
 
+def _case(scenario, speed, perturbation, sets):
+    """`lateral-can compare`'s ABS + VG SMC case."""
+    (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [speed], [perturbation], overrides=list(sets))
+    return case
+
+
+def _rms(scenario, speed, perturbation, sets=()):
+    return run_case(_case(scenario, speed, perturbation, sets))["lat_err_rms_m"]
+
+
 def _factor(scenario, speed, seconds, sets=()):
-    (case,) = build_cases([scenario], ["abs"], ["vg_smc"], [speed], ["nominal"],
-                          overrides=list(sets))
+    case = _case(scenario, speed, "nominal", sets)
     result = sim.run(dict(case.spec, duration=seconds), case.sim_config())
     return result.learned["blocks"]["stiffness"]["values"]["factor"]
