@@ -253,13 +253,13 @@ class Chain:
                                            0, NAN))
         if mode == _CASCADE:
             beta, bank = (ekf[0], ekf[3] * self._inv_m) if ekf[5] else (0.0, 0.0)
-            path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, yaw_rate, beta)
+            path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, yaw_rate, beta, kappa_rate)
             if entered:                        # the merge path from the car to the path starts here
                 m = self.merge.start(path[0], path[1], kappa - yaw_rate / speed if speed > 0.0 else 0.0, speed)
             else:
                 m = self.merge.step(dt, speed)
             ttc = self.ttc.step(dt, new_tuple(TTCInput, (path[0] - m[0], path[1] - m[1], kappa - m[2],
-                                                         kappa_rate - speed * m[3], speed, yaw_rate, beta, delta,
+                                                         path[3] - speed * m[3], speed, yaw_rate, beta, delta,
                                                          bank)),
                                 adapt and not self._cut, adapt and not self._saturated)
             delta_des, valid, kappa_est = ttc[0], ttc[1] and path[2], ttc[2]

@@ -75,11 +75,13 @@ def test_bs_steady_output_is_the_feedforward(ff):
 
 def test_abs_uses_its_estimate_unless_told_otherwise():
     v, kappa_hat, kappa_meas = 20.0, 0.003, 0.006
-    est, meas = StubModel(), StubModel()
+    est, seed, meas = StubModel(), StubModel(), StubModel()
     a = ABSTracker(ABSParams(feedforward="dynamic"), VP, est)
+    c = ABSTracker(ABSParams(feedforward="dynamic", follow_kappa_rate=False), VP, seed)
     b = ABSTracker(ABSParams(feedforward="dynamic", ff_curvature="measured"), VP, meas)
-    for ctrl in (a, b):
+    for ctrl in (a, b, c):
         ctrl.reset(kappa_hat=kappa_hat)
         ctrl.step(0.01, TTCInput(0.0, 0.0, kappa_meas, 0.002, v, v * kappa_hat), adapt=False)
-    assert est.calls == [(kappa_hat, 0.0, v)]        # frozen estimate: its rate is 0
+    assert est.calls == [pytest.approx((kappa_hat, 0.002, v))]   # frozen laws: it moves at the path's rate only
+    assert seed.calls == [(kappa_hat, 0.0, v)]       # the seed's law: a frozen estimate does not move
     assert meas.calls == [(kappa_meas, 0.002, v)]

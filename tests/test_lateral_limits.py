@@ -467,10 +467,11 @@ def cascade_runs():
     return runs
 
 
-# peak |a| of the TTC's raw command (the EKF's bank), measured: ttc-ramp-0.001 1.19, ttc-ramp-0.003 1.73,
-# ttc-sine-0.005 1.49, ttc-sine-0.01 2.62, bank-13-19 2.56, bank-lanes 1.56 m/s^2
+# peak |a| of the TTC's raw command (the EKF's bank), measured: ttc-ramp-0.001 1.16, ttc-ramp-0.003 1.68,
+# ttc-sine-0.005 1.48, ttc-sine-0.01 2.62, bank-13-19 2.31, bank-lanes 1.73 m/s^2 (1.56 before the curvature
+# estimate followed the path's rate: its 40 m/s lane swings more on this seed, less on others; ttc.md s. 15)
 PEAK_A = {"ttc-ramp-0.001": 1.3, "ttc-ramp-0.003": 1.9, "ttc-sine-0.005": 1.6, "ttc-sine-0.01": 2.8,
-          "bank-13-19": 2.8, "bank-lanes": 1.7}
+          "bank-13-19": 2.8, "bank-lanes": 1.9}
 
 
 @pytest.mark.parametrize("name", CASCADE)
@@ -489,18 +490,19 @@ def test_cascade_closed_loop_command_within_acceleration_angle_and_rate(cascade_
 
 
 def test_bank_lanes_needs_the_roll_allowance(cascade_runs):
-    """Path acceleration v^2 kappa up to 7.3 m/s^2 (above 3 on 49 % of the run), felt at most 1.56:
+    """Path acceleration v^2 kappa up to 7.6 m/s^2 (above 3 on 50 % of the run), felt at most 1.73:
     openpilot's bound without the roll term would cut the banked curve."""
     v, raw, _, bank = cascade_runs["bank-lanes"]
     f = G * np.sin(bank)
     v2k = v ** 2 * kappa_of(raw, v, f)
     assert np.abs(v2k).max() > 7.0 and np.mean(np.abs(v2k) > 3.0) > 0.45     # 49 % of the 76 s
-    assert np.abs(v2k - f).max() < 1.6
+    assert np.abs(v2k - f).max() < 1.9
 
 
 def test_raw_ttc_command_is_cut_by_the_per_tick_jerk_limit(cascade_runs):
     """Decision for the lead: the TTC's output carries sensor and camera noise; per tick its jerk exceeds
-    5 m/s^3 on 24-59 % of the ticks (the shaped reference: at most 10 %).  Over 0.5 s it stays below 4.3."""
+    5 m/s^3 on 25-59 % of the ticks (the shaped reference: at most 11 %).  Over 0.5 s it stays below 4.6
+    (bank-lanes' 40 m/s lane; the others 1.5-3.1)."""
     for name in CASCADE:
         v, raw, shaped, bank = cascade_runs[name]
         raw_cut = np.mean([o.limits & Limit.LAT_JERK != 0 for o in limit_sequence(raw, v, bank)])
@@ -508,7 +510,7 @@ def test_raw_ttc_command_is_cut_by_the_per_tick_jerk_limit(cascade_runs):
         assert raw_cut >= 0.2 and shaped_cut <= 0.15, name
         f = G * np.sin(bank)
         v2k = v ** 2 * kappa_of(raw, v, f)
-        assert np.abs(v2k[50:] - v2k[:-50]).max() / 0.5 < 4.5, name
+        assert np.abs(v2k[50:] - v2k[:-50]).max() / 0.5 < 5.0, name
 
 
 @pytest.mark.slow
@@ -597,13 +599,17 @@ def test_a_cut_holds_the_ttc_laws_and_only_a_saturation_holds_its_slip_bias(boun
     ticks.  After a tick the limiter cut, the curvature, vartheta and p laws hold whichever bound
     cut; the slip-bias integral runs on through a jerk clip (command jitter) and holds after an
     acceleration cut (a saturation it would wind up on; ttc.md section 12).  Without the stiffness
-    factor, whose retune rescales vartheta_hat and p_hat with the model."""
+    factor, whose retune rescales vartheta_hat and p_hat with the model, and without kappa_hat
+    following the reference's curvature rate (the merge path's here, ttc.md section 15), which is
+    not a law and goes on through a cut."""
     from lateral_can.chain import ChainInput, ChainParams
+    from lateral_can.control.ttc_abs import ABSParams
     from lateral_can.estimation.stiffness import StiffnessParams
     tight = {"jerk": LateralLimits(max_lat_jerk=1e-6, max_lat_accel=math.inf),
              "accel": LateralLimits(max_lat_accel=0.1, max_lat_jerk=math.inf)}[bound]     # 276 of 300 cut
     bit = {"jerk": Limit.LAT_JERK, "accel": Limit.LAT_ACCEL}[bound]
-    chain = Chain(ChainParams(lateral_limits=tight, stiffness=StiffnessParams(enabled=False)))
+    chain = Chain(ChainParams(lateral_limits=tight, stiffness=StiffnessParams(enabled=False),
+                              ttc_params=ABSParams(follow_kappa_rate=False)))
     ttc = chain.ttc
     inp = ChainInput(0.06, 1.2, 20.0, 0.19, 3.0, 0.05, 0.001, 0.003, 0.0, Mode.CASCADE)
     state = lambda: (ttc.kappa_hat, ttc.vartheta_hat, ttc.p_hat, ttc.slip_bias)

@@ -33,31 +33,37 @@ def nominal():
 
 @pytest.mark.parametrize("scenario, speed, perturbation", CASES)
 def test_model_mismatch_stays_on_the_path(nominal, scenario, speed, perturbation):
-    """Measured: 0.044, 0.034, 0.049, 0.0030 and 0.0088 m against nominal 0.018 (30 m/s), 0.0024 and
-    0.0068 m (10 m/s): within 3x of nominal and 6 cm, engaged throughout."""
+    """Measured: 0.0082, 0.0049, 0.0110, 0.0028 and 0.0070 m against nominal 0.0048 (30 m/s), 0.0020
+    and 0.0020 m (10 m/s): within 4x of nominal and 1.5 cm, engaged throughout.  (Before the curvature
+    estimate followed the path's rate, ttc.md section 15: 0.044, 0.034, 0.049, 0.0030, 0.0088 m against
+    0.018, 0.0024, 0.0068 m, before the stiffness factor.)"""
     r, n = row(scenario, speed, perturbation), nominal[(scenario, speed)]
     assert "disengaged_s" not in r["failed"]
-    assert r["lat_err_rms_m"] <= min(3.0 * n["lat_err_rms_m"], 0.06), (r["lat_err_rms_m"], n["lat_err_rms_m"])
+    assert r["lat_err_rms_m"] <= min(4.0 * n["lat_err_rms_m"], 0.015), (r["lat_err_rms_m"], n["lat_err_rms_m"])
 
 
 FROZEN = ["ttc.l2=inf", "ttc.l3=inf"]    # the plant-parameter laws off (ttc.md section 13)
 
 
 def test_frozen_plant_laws_keep_a_60_ms_late_eps_on_the_path_drive_after_drive():
-    """The car's EPS 60 ms later than the model's, ttc-ramp-0.003 at 10 m/s: the default laws drift
-    (the case's third drive 0.86 m; noise seeds 0-5, three drives each: 0.23-1.00 m, every seed
-    cycling by the second drive); with vartheta and p frozen at nominal the third drive holds 0.068 m
-    (seeds 0-5: median 0.066 m, but 0.26-0.45 m in four of the 18 drives, seeds 2, 4 and 5).  +60 ms
-    is the edge of the cascade's margin: on ttc-sine-0.005 at 20 m/s neither holds on every seed
-    (frozen laws without the stiffness factor cycle on 2 of 6 seeds, with it each seed in at least one
-    of three drives; ttc.md section 13), so that case, which held on the sweep's seed, is no test."""
-    def rms(sets, drives):
-        (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [10.0], ["delay+60"], overrides=sets,
-                              drives=drives)
-        return run_case(case)["lat_err_rms_m"]
-    frozen = rms(FROZEN, drives=3)
-    assert frozen < 0.1
-    assert rms([], 3) > 2.0 * frozen
+    """The car's EPS 60 ms later than the model's, ttc-ramp-0.003 at 10 m/s, three drives in a row on the
+    case's noise seed and seeds 0 and 1: the default laws drift and cycle by the second drive (measured:
+    median 0.81 m, 0.23-0.90 m); with vartheta and p frozen at nominal the median drive holds 0.064 m,
+    but +60 ms is the edge of the cascade's margin and two of the nine drives cycle (0.32, 0.33 m; on
+    seeds 0-5, 3 of 21 over 0.1 m, 4 with the seed's constant-curvature law; ttc.md sections 13, 15)."""
+    (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [10.0], ["delay+60"])
+    (frozen_case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [10.0], ["delay+60"], overrides=FROZEN)
+
+    def drives(c):
+        out = []
+        for seed in (c.seed, 0, 1):
+            config, learned = dataclasses.replace(c.sim_config(), seed=seed), None
+            for _ in range(3):
+                r = sim.run(c.spec, config, learned)
+                learned = r.learned
+                out.append(r.metrics["lat_err_rms_m"])
+        return sorted(out)
+    assert drives(frozen_case)[4] < 0.1 and drives(case)[4] > 0.5
 
 
 @pytest.mark.parametrize("scenario, speed, bound", [("ttc-sine-0.005", 20.0, 0.03), ("ttc-ramp-0.003", 10.0, 0.005)])
@@ -73,8 +79,10 @@ def test_the_bs_holds_a_60_ms_late_eps_on_every_seed(scenario, speed, bound):
 
 def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
     """The 40 m/s lane's cycling (ttc.md section 9) once left seeds 3 and 4 0.31 / 0.95 m off the
-    path; with the leak of p_hat (section 14) seeds 1-5 peak at 0.29, 0.19, 0.26, 0.27, 0.22 m,
-    within the scenario's 0.3 m (measured), and seed 3 without the leak still cycles (0.42 m)."""
+    path; the leak of p_hat (section 14) held seeds 1-5 at 0.29, 0.19, 0.26, 0.27, 0.22 m, within the
+    scenario's 0.3 m, and with the curvature estimate following the path's rate (section 15) they
+    peak at 0.070, 0.140, 0.122, 0.171, 0.191 m, with or without the leak (measured); with neither,
+    seed 4 still cycles (1.01 m)."""
     spec = scenarios.load("bank-lanes")
 
     def run(seed, sets=()):
@@ -82,5 +90,6 @@ def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
         return sim.run(spec, sim.SimConfig(chain=c.chain, safety=c.safety, seed=seed))
 
     for seed in range(1, 6):
-        assert failed_criteria(run(seed)) == [], seed
-    assert run(3, ["ttc.leakage=0"]).metrics["lat_err_max_m"] > 0.38
+        r = run(seed)
+        assert failed_criteria(r) == [] and r.metrics["lat_err_max_m"] <= 0.25, seed
+    assert run(4, ["ttc.leakage=0", "ttc.follow_kappa_rate=false"]).metrics["lat_err_max_m"] > 0.5

@@ -34,7 +34,8 @@ def test_scenario_meets_its_criteria_over_the_virtual_bus(name):
 @pytest.mark.parametrize("name", names(faults=True))
 def test_fault_scenario_meets_its_criteria_over_the_virtual_bus(name):
     """Back on the path after the fault and the driver's new engage (the merge path, measured:
-    0.004-0.034 m in the last second; the two that drift 3.5-3.9 m off merge for about 5 s)."""
+    0.003-0.010 m in the last second; the three the fault leaves drifting 3.5-7.2 m off, with the
+    wheel where it stopped, merge back in 5-8 s)."""
     result = demo(name)
     assert not failed_criteria(result)
 

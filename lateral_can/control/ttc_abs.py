@@ -11,15 +11,18 @@ in step 3), with the signs worked out again (the seed's follow its wrong x2' = x
 
     z1 = x1,  z2 = x2 + c1*x1,  alpha2 = -(1 + c1*c2)*x1 - (c1 + c2)*x2 - theta1_hat
     z3 = x3 - alpha2
-    theta1_hat' = (1/l1)*(z2 + (c1 + c2)*z3)          (kappa_hat' = theta1_hat'/v^2)
+    theta1_hat' = (1/l1)*(z2 + (c1 + c2)*z3)          (kappa_hat' = theta1_hat'/v^2 + kappa')
     ubar = -z2 - c3*z3 - vartheta_hat*phi - (1 + c1*c2)*x2 - (c1 + c2)*(x3 + theta1_hat) - theta1_hat'
     delta = -p_hat*ubar/v                             (u = -v*b2*delta = b2*p_hat*ubar)
     vartheta_hat' = (1/l2)*phi*z3,   p_hat' = -(1/l3)*sign(b2)*ubar*z3
 
 so that V3 = (z1^2 + z2^2 + z3^2)/2 + l1*th1~^2/2 + l2*vartheta~^2/2 + l3*|b2|*p~^2/2
-has V3' = -c1*z1^2 - c2*z2^2 - c3*z3^2 (v and kappa constant).  Added against drift
-(erratum 5): projection of each estimate onto bounds, a dead zone on |z|, and
-``adapt=False`` freezes all three.  Against the drift of vartheta_hat and p_hat on the EPS's
+has V3' = -c1*z1^2 - c2*z2^2 - c3*z3^2 (v constant).  The seed takes kappa constant; here
+kappa_hat also follows the path's measured curvature rate kappa' (the TTC input ``kappa_rate``),
+which keeps V3' as it is for a curvature that changes (ttc.md section 15; ``follow_kappa_rate``
+False: the seed's law).  Added against drift (erratum 5): projection of each estimate onto
+bounds, a dead zone on |z|, and ``adapt=False`` freezes the three laws (kappa_hat still follows
+kappa').  Against the drift of vartheta_hat and p_hat on the EPS's
 unmodelled lag (p_hat creeps up until the cascade cycles: a 2-minute drive at 10 m/s on a model
 30 % off ends 12 m off the path, and saved at each restart it ratchets up drive after drive),
 sigma-modification towards the nominal values (ttc.md section 14):
@@ -78,6 +81,7 @@ class ABSParams(FrozenParams):
     l1_speed: float = 20.0      # m/s: above it lambda1 grows as v (the curvature loop loses damping at
                                 #   high speed with a fixed lambda1: 0.28 m cycling at 40 m/s; ttc.md s. 8)
     kappa_max: float = 0.2      # 1/m, projection bound |kappa_hat| <= kappa_max
+    follow_kappa_rate: bool = True   # kappa_hat' includes the path's kappa' (ttc.md s. 15); False: the seed's
     factor_min: float = 0.7     # projection of vartheta_hat and p_hat onto
     factor_max: float = 1.2     #   [factor_min, factor_max] * nominal (1.4 lets p_hat run high enough on
                                 #   the compliant gear to destabilise the cascade at 9 m/s, ttc.md s. 8)
@@ -142,6 +146,7 @@ class ABSTracker:
         self._g1, self._g2, self._g3 = 1.0 / params.l1, 1.0 / params.l2, 1.0 / params.l3
         self._l1_speed = params.l1_speed
         self._kmax = params.kappa_max
+        self._follow_rate = params.follow_kappa_rate
         self._dz2 = params.dead_zone * params.dead_zone
         self._sigma = params.leakage
         self._steer_model = steer_model
@@ -234,21 +239,21 @@ class ABSTracker:
         z3 = x3 + k1 * x1 + c12 * x2 + theta1_hat
         outside = (x1 * x1 + z2 * z2 + z3 * z3) > self._dz2
         adapting = adapt and outside
+        kmax = self._kmax
+        rate = kappa_rate if self._follow_rate else 0.0      # kappa_hat' = kappa' + the law's (section 15)
         if adapting:
-            kmax = self._kmax
             g1 = self._g1 if v <= self._l1_speed else self._g1 * self._l1_speed / v
-            k_new = kh + dt * g1 * (z2 + c12 * z3) / q
-            k_new = kmax if k_new > kmax else (-kmax if k_new < -kmax else k_new)
-            kappa_hat_rate = (k_new - kh) / dt
-        else:
-            k_new, kappa_hat_rate = kh, 0.0
+            rate += g1 * (z2 + c12 * z3) / q
+        k_new = kh + dt * rate
+        k_new = kmax if k_new > kmax else (-kmax if k_new < -kmax else k_new)
+        kappa_hat_rate = (k_new - kh) / dt
+        self.kappa_hat = k_new
         ubar = -z2 - c3 * z3 - vth * phi - k1 * x2 - c12 * (x3 + theta1_hat) - q * kappa_hat_rate
         delta = -ph * ubar / v
         if adapting:
             sigma = self._sigma
             vt_new = vth + dt * (self._g2 * phi * z3 - sigma * (vth - self.vartheta_nominal))
             p_new = ph - dt * (self._g3 * self._sign_b2 * ubar * z3 + sigma * (ph - self.p_nominal))
-            self.kappa_hat = k_new
             self.vartheta_hat = self._vt_lo if vt_new < self._vt_lo else (self._vt_hi if vt_new > self._vt_hi else vt_new)
             self.p_hat = self._p_lo if p_new < self._p_lo else (self._p_hi if p_new > self._p_hi else p_new)
         gain, v_max, b_max = self._bias            # b_hat' = -(c1/(T v)) x1 up to v_max
