@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from lateral_can import evidence as ev
+from lateral_can.control.ttc_abs import ABSParams
 from lateral_can.scenarios import Scenario, load
 from lateral_can.sim import SimResult
 
@@ -119,7 +120,7 @@ def test_load_trace_is_the_sim_run():
 
 def test_bank_error_within_1_deg_on_13_19_and_38():
     """Target: bank error <= 1 deg on 13, 19 and 38 deg.  Measured (max from 3 s into each
-    stretch): 13 deg 0.33, 19 deg 0.33, 38 deg 0.37 deg; the other lanes (29.5-0 deg) 0.28-0.38."""
+    stretch): 13 deg 0.29, 19 deg 0.31, 38 deg 0.40 deg; the other lanes (29.5-0 deg) 0.30-0.35."""
     segments = ev.bank_segments("bank-13-19") + ev.bank_segments("bank-lanes")
     by_bank = {round(s["bank_deg"], 1): s for s in segments}
     assert {13.0, 19.0, 38.0} <= set(by_bank)
@@ -135,9 +136,21 @@ def test_bank_error_within_1_deg_on_13_19_and_38():
 def test_abs_curvature_estimate_within_5_percent_in_4_s():
     """Target: the ABS curvature estimate within 5 % in <= 4 s.  Measured on the seed's ramp to
     0.003 1/m at 20 m/s: it enters the band at the ramp's end but leaves it until 13.1 s
-    later; from 4 s on the error is 2.8 % on average and 9.9 % at worst."""
+    later; from 4 s on the error is 3.2 % on average and 10.6 % at worst."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
     assert seg["converged_s"] <= 4.0
+
+
+def test_abs_curvature_estimate_meets_the_target_where_the_curve_changes():
+    """bank-13-19's two curves (0.0066 and 0.0087 1/m, reached through ramps and held with the bank
+    changing): with kappa_hat following the path's rate (ttc.md section 15) within 5 % for good 0.48
+    and 0.34 s after each begins, 1.1 / 0.9 % mean error from 4 s on (measured); with the seed's
+    constant-curvature law 10.4 and 11.4 s, 4.7 / 7.1 %."""
+    segs = ev.curvature_segments("bank-13-19")
+    assert [round(s["kappa"], 4) for s in segs] == [0.0066, 0.0087]
+    assert all(s["converged_s"] <= 4.0 and s["err_after_4s_mean_pct"] <= 3.0 for s in segs)
+    seed_law = ev.curvature_segments("bank-13-19", ttc_params=ABSParams(follow_kappa_rate=False))
+    assert all(s["converged_s"] > 8.0 for s in seed_law)
 
 
 def test_abs_curvature_estimate_on_average_and_where_it_fails():
@@ -159,9 +172,9 @@ def test_abs_curvature_estimate_on_average_and_where_it_fails():
 
 def test_curvature_tracking_converges_and_the_yaw_rate_jitters_above_v_kappa():
     """The seed (5.2.2, 5.3.2): the errors converge at constant curvature and the yaw rate does
-    not exceed v*kappa.  Measured: ramp 0.003 lateral error 0.015 m max, 0.006 m in the last
-    second; ramp 0.001 0.017 / 0.008 m.  The yaw rate does exceed v*kappa, by the cascade's
-    steering jitter: peaks 0.077 / 0.060, 0.040 / 0.025 rad/s (true yaw rate; sine 0.005:
+    not exceed v*kappa.  Measured: ramp 0.003 lateral error 0.010 m max, 0.006 m in the last
+    second; ramp 0.001 0.016 / 0.008 m.  The yaw rate does exceed v*kappa, by the cascade's
+    steering jitter: peaks 0.075 / 0.060, 0.038 / 0.025 rad/s (true yaw rate; sine 0.005:
     0.092 / 0.075)."""
     for name, final in (("ttc-ramp-0.003", 0.01), ("ttc-ramp-0.001", 0.015)):
         c = ev.curvature_tracking(name)

@@ -19,10 +19,10 @@ the rate of each of the two frames,
 
     |kappa_k - kappa_(k-1) - kappa'_j*(t_k - t_(k-1))| <= rate_tolerance,   j = k-1, k
 
-(t the frames' capture times, from their ages), and while the rate passed on, integrated, has
-not left the curvature's own change over those intervals by more than `rate_tolerance` (the
-sum telescopes, so the curvature's noise does not add up; it leaks with `rate_memory` s so the
-rate's own noise does not add up over hours either).  A frame that fails, or the first after a
+(t the frames' capture times, from their ages), and while the rate passed on, integrated (the
+two frames' trapezoid), has not left the curvature's own change over those intervals by more
+than `rate_tolerance` (the sum telescopes, so the curvature's noise does not add up; it leaks
+with `rate_memory` s so the rate's own noise does not add up over hours either).  A frame that fails, or the first after a
 gap, passes 0 until the next one agrees.  A rate that is garbage or from another path then
 moves the estimate by at most about `rate_tolerance` a frame before it is dropped, and one
 biased or stuck by b by about min(b, rate_tolerance/rate_memory) a second.
@@ -96,9 +96,13 @@ class PathPredictor:
         while both frames' rates account for the curvature's change between them."""
         last_kappa, last_rate = self._frame
         change, tol = kappa - last_kappa, self.params.rate_tolerance
-        missed = last_rate * elapsed - change
         decay = math.exp(-elapsed / self.params.rate_memory)
-        self._drift = self._drift * decay + missed if self.kappa_rate != 0.0 else self._drift * decay
-        agrees = abs(missed) <= tol and abs(change - kappa_rate * elapsed) <= tol and abs(self._drift) <= tol
+        if self.kappa_rate != 0.0:           # the interval it was followed for: what the change misses of the
+            lo, hi = sorted((last_rate * elapsed, kappa_rate * elapsed))     # span of the two rates (a kink)
+            self._drift = self._drift * decay + (lo - change if change < lo else (hi - change if change > hi else 0.0))
+        else:
+            self._drift *= decay
+        agrees = (abs(change - last_rate * elapsed) <= tol and abs(change - kappa_rate * elapsed) <= tol
+                  and abs(self._drift) <= tol)
         self.kappa_rate = kappa_rate if agrees else 0.0          # NaN (no last frame) agrees with nothing
         self._frame = (kappa, kappa_rate)
