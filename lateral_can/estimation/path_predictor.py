@@ -19,10 +19,11 @@ the rate of each of the two frames,
 
     |kappa_k - kappa_(k-1) - kappa'_j*(t_k - t_(k-1))| <= rate_tolerance,   j = k-1, k
 
-(t the frames' capture times, from their ages), and while the rate passed on, integrated (the
-two frames' trapezoid), has not left the curvature's own change over those intervals by more
-than `rate_tolerance` (the sum telescopes, so the curvature's noise does not add up; it leaks
-with `rate_memory` s so the rate's own noise does not add up over hours either).  A frame that fails, or the first after a
+(t the frames' capture times, from their ages), and while, summed over the intervals it was
+passed on for, what the curvature's change misses of the span between the two frames' kappa'*dt
+(zero inside it: a kink of the rate costs nothing) stays within `rate_tolerance` (the sum
+telescopes, so the curvature's noise does not add up; it leaks with `rate_memory` s so the
+rate's own noise does not add up over hours either).  A frame that fails, or the first after a
 gap, passes 0 until the next one agrees.  A rate that is garbage or from another path then
 moves the estimate by at most about `rate_tolerance` a frame before it is dropped, and one
 biased or stuck by b by about min(b, rate_tolerance/rate_memory) a second.
