@@ -516,8 +516,9 @@ def test_raw_ttc_command_is_cut_by_the_per_tick_jerk_limit(cascade_runs):
 @pytest.mark.slow
 def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_reference_it_does_not(request):
     """bank-13-19: the limiter before the reference filter (inside the TTC's loop, which does not know its
-    command was cut) drives a growing oscillation, 14.7 m off the path; behind the filter it costs 2 mm
-    (0.067 against 0.065 m without the limiter; measured).
+    command was cut) drives a growing oscillation, 12.5 m off the path; behind the filter it costs nothing
+    (0.022 against 0.023 m without the limiter; measured; 14.7 m and 0.067 / 0.065 m before the curvature estimate
+    followed the path's rate, ttc.md section 15).
     The experiment swaps the chain's reference filter, a block the compiled Chain types, so with the
     compiled build it runs itself from the source (LATERAL_CAN_PURE=1) in a subprocess."""
     if not os.environ.get("LATERAL_CAN_PURE"):
