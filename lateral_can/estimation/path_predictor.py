@@ -72,7 +72,7 @@ class PathPredictor:
         self.kappa_rate = 0.0
         self._age = float("inf")
         self._frame = (float("nan"), 0.0)     # the last frame's (kappa, kappa')
-        self._drift = 0.0                     # 1/m, the followed rate's integral minus the curvature's change
+        self._drift = 0.0                     # 1/m, what the curvature's changes missed of the followed rates, summed
 
     def step(self, dt: float, e_y: float, e_psi: float, kappa: float, age: float,
              v: float, yaw_rate: float, beta: float = 0.0, kappa_rate: float = 0.0) -> PathEstimate:
@@ -94,7 +94,8 @@ class PathPredictor:
 
     def _check_rate(self, elapsed: float, kappa: float, kappa_rate: float) -> None:
         """A new frame, ``elapsed`` s after the last one was captured (inf: none): pass its kappa' on
-        while both frames' rates account for the curvature's change between them."""
+        while both frames' rates account for the curvature's change between them, and the misses of
+        the intervals followed, summed, stay within the tolerance."""
         last_kappa, last_rate = self._frame
         change, tol = kappa - last_kappa, self.params.rate_tolerance
         decay = math.exp(-elapsed / self.params.rate_memory)
