@@ -98,13 +98,11 @@ class PathPredictor:
         the intervals followed, summed, stay within the tolerance."""
         last_kappa, last_rate = self._frame
         change, tol = kappa - last_kappa, self.params.rate_tolerance
-        decay = math.exp(-elapsed / self.params.rate_memory)
+        by_last, by_new = last_rate * elapsed, kappa_rate * elapsed       # the change each rate accounts for
+        self._drift *= math.exp(-elapsed / self.params.rate_memory)
         if self.kappa_rate != 0.0:           # the interval it was followed for: what the change misses of the
-            lo, hi = sorted((last_rate * elapsed, kappa_rate * elapsed))     # span of the two rates (a kink)
-            self._drift = self._drift * decay + (lo - change if change < lo else (hi - change if change > hi else 0.0))
-        else:
-            self._drift *= decay
-        agrees = (abs(change - last_rate * elapsed) <= tol and abs(change - kappa_rate * elapsed) <= tol
-                  and abs(self._drift) <= tol)
+            lo, hi = (by_last, by_new) if by_last <= by_new else (by_new, by_last)     # span (a kink: nothing)
+            self._drift += lo - change if change < lo else (hi - change if change > hi else 0.0)
+        agrees = abs(change - by_last) <= tol and abs(change - by_new) <= tol and abs(self._drift) <= tol
         self.kappa_rate = kappa_rate if agrees else 0.0          # NaN (no last frame) agrees with nothing
         self._frame = (kappa, kappa_rate)
