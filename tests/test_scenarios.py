@@ -40,6 +40,23 @@ def test_fault_scenario_meets_its_criteria_over_the_virtual_bus(name):
     assert not failed_criteria(result)
 
 
+def test_a_garbage_curvature_rate_leaves_the_car_on_the_path():
+    """fault-yaw-garbage's fault on the path's curvature rate instead (uniform over the DBC's +-0.032
+    1/(m s), valid frames, 2-4 s), engaged throughout at 20 m/s: the path predictor passes no garbage
+    frame on to the curvature estimate (ttc.md section 15), so the car stays on the path (from the
+    fault on at most 0.010 m off; measured); with the check opened (a tolerance of 1e9 1/m) the
+    estimate follows the garbage: 0.19 m off (0.47 and 0.99 m on noise seeds 1 and 2)."""
+    spec = load("fault-yaw-garbage")
+    spec = {**spec, "faults": [{**spec["faults"][0], "role": "path_curvature_rate"}],
+            "command": [[0.0, "off"], [0.1, "cascade"]], "duration": 10.0}
+
+    def worst(sets):
+        tr = asyncio.run(run_demo(spec, service_config(spec, None, sets, {}), fast=True, seed=0)).trace
+        return np.abs(tr["e_y"][tr["t"] >= 2.0]).max()
+    assert worst([]) < 0.02
+    assert worst(["path.rate_tolerance=1e9"]) > 0.1
+
+
 @pytest.mark.parametrize("name", ["sac-square-18", "ttc-ramp-0.003"])
 def test_sim_and_demo_agree(name):
     """Same chain, same plant, same sensors: only the transport differs (frames through the DBC,
