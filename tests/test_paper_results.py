@@ -129,45 +129,49 @@ def test_bank_error_within_1_deg_on_13_19_and_38():
     assert max(s["err_max_deg"] for s in segments) <= 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="not met: the ABS TTC's curvature estimate is the adaptive loop's own "
-                   "parameter and carries the cascade's steering jitter (+-8 % at 20 m/s, sensor noise and EPS "
-                   "friction); slower adaptation meets it here but fails bank-13-19's tracking bound; "
-                   "docs/paper_results.md")
 def test_abs_curvature_estimate_within_5_percent_in_4_s():
     """Target: the ABS curvature estimate within 5 % in <= 4 s.  Measured on the seed's ramp to
-    0.003 1/m at 20 m/s: it enters the band at the ramp's end but leaves it until 13.1 s
-    later; from 4 s on the error is 3.2 % on average and 10.6 % at worst."""
+    0.003 1/m at 20 m/s: the reported estimate (kappa_hat's learned part low-passed over 2 s, the
+    path's rate passed through; ttc.md section 16) is in the band from the ramp's end on, from
+    4 s on 2.4 % mean, 3.3 % max (seeds 0-5: max 2.5-4.6 %).  kappa_hat itself, the adaptive
+    law's parameter (``estimate_time = 0``), carries the cascade's jitter: in the band for good
+    only 13.1 s after the ramp, 10.6 % max."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
-    assert seg["converged_s"] <= 4.0
+    assert seg["converged_s"] <= 4.0 and seg["err_after_4s_max_pct"] <= 4.0
+    (raw,) = ev.curvature_segments("ttc-ramp-0.003", ttc_params=ABSParams(estimate_time=0.0))
+    assert raw["converged_s"] > 8.0 and raw["err_after_4s_max_pct"] > 8.0
 
 
 def test_abs_curvature_estimate_meets_the_target_where_the_curve_changes():
     """bank-13-19's two curves (0.0066 and 0.0087 1/m, reached through ramps and held with the bank
-    changing): with kappa_hat following the path's rate (ttc.md section 15) within 5 % for good 0.48
-    and 0.34 s after each begins, 1.1 / 0.9 % mean error from 4 s on (measured); with the seed's
-    constant-curvature law 10.4 and 11.4 s, 4.7 / 7.1 %."""
+    changing): with kappa_hat following the path's rate (ttc.md section 15) kappa_hat itself is
+    within 5 % for good 0.48 and 0.34 s after each begins, 1.1 / 0.9 % mean error from 4 s on, and
+    the reported estimate (section 16) from the start, 0.14 / 0.89 % (measured); with the seed's
+    constant-curvature law kappa_hat needs 10.4 and 11.4 s (4.7 / 7.1 %), the reported estimate,
+    which then has no rate to pass through, 9.9 s and more than the 8 s stretch."""
     segs = ev.curvature_segments("bank-13-19")
     assert [round(s["kappa"], 4) for s in segs] == [0.0066, 0.0087]
-    assert all(s["converged_s"] <= 4.0 and s["err_after_4s_mean_pct"] <= 3.0 for s in segs)
+    assert all(s["converged_s"] <= 4.0 and s["err_after_4s_mean_pct"] <= 1.5 for s in segs)
+    raw = ev.curvature_segments("bank-13-19", ttc_params=ABSParams(estimate_time=0.0))
+    assert all(s["converged_s"] <= 4.0 and s["err_after_4s_mean_pct"] <= 3.0 for s in raw)
     seed_law = ev.curvature_segments("bank-13-19", ttc_params=ABSParams(follow_kappa_rate=False))
-    assert all(s["converged_s"] > 8.0 for s in seed_law)
+    assert all(not s["converged_s"] <= 8.0 for s in seed_law)
 
 
 def test_abs_curvature_estimate_on_average_and_where_it_fails():
-    """What the estimate does meet, and the 9 m/s lane of bank-lanes: from 4 s into the seed's
-    ramp the mean error is 3.2 % (last second 2.1 %; 2.8 / 2.4 % before the estimate followed the
-    path's rate, ttc.md section 15); 5.1 / 3.9 % while the chain did not model the steering's
-    compliance (models/vehicle.py) and the leak of p_hat (ttc.md section 14) left kappa_hat to take
-    up the gear's give; in the 40 and 35.8 m/s lanes 9.4 and 3.5 % (5.7 and 5.1 % before; the 40 m/s
-    lane swings, section 9: 1.1-6.4 % on noise seeds 1-3); at 8.9 m/s the cascade no longer hunts
-    (the scheduled heading reference, ttc.md section 11) and the estimate's bias is 6.2 % (70 % before
-    the leakage, 97 % swinging before section 11; docs/paper_results.md)."""
+    """The reported estimate's mean error (ttc.md section 16), and bank-lanes: from 4 s into the
+    seed's ramp 2.4 % (last second 2.7 %; kappa_hat itself 3.2 / 2.1 %: the mean left is kappa_hat's
+    bias from the gyro's bias and the heading offset b_hat leaves); in the 40 and 35.8 m/s lanes 2.6
+    and 2.2 % (kappa_hat 9.4 and 3.5 %: the 40 m/s lane swings, section 9, and is the one stretch of
+    seed 0 not within 5 % for good, 5.8 % max); at 8.9 m/s, where the cascade no longer hunts (the
+    scheduled heading reference, section 11), 1.3 % (kappa_hat 6.1 %; 70 % before the leakage, 97 %
+    swinging before section 11; docs/paper_results.md)."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
-    assert seg["err_after_4s_mean_pct"] <= 3.5 and seg["err_last_s_mean_pct"] <= 3.5
+    assert seg["err_after_4s_mean_pct"] <= 3.0 and seg["err_last_s_mean_pct"] <= 3.5
     lanes = ev.curvature_segments("bank-lanes")
     assert [round(s["speed"], 1) for s in lanes][:2] == [40.0, 35.8]
-    assert all(s["err_after_4s_mean_pct"] <= 10.0 for s in lanes[:2])
-    assert lanes[-1]["speed"] == pytest.approx(8.9) and lanes[-1]["err_after_4s_mean_pct"] <= 10.0
+    assert all(s["err_after_4s_mean_pct"] <= 4.0 for s in lanes[:2])
+    assert lanes[-1]["speed"] == pytest.approx(8.9) and lanes[-1]["err_after_4s_mean_pct"] <= 3.0
 
 
 def test_curvature_tracking_converges_and_the_yaw_rate_jitters_above_v_kappa():

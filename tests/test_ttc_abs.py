@@ -222,6 +222,28 @@ def test_kappa_estimate_constant_when_speed_changes():
         assert ctrl.kappa_hat == 0.004
 
 
+def test_reported_estimate_passes_the_rate_and_low_passes_the_learning():
+    """ttc.md section 16: kappa_est takes the followed kappa' at once and kappa_hat's learned part
+    through a first-order lag of estimate_time (2 s); estimate_time = 0 reports kappa_hat."""
+    ctrl = ABSTracker(ABSParams(), VP)
+    on_the_curve = TTCInput(0.0, 0.0, 0.0, 1e-3, 20.0, 0.0)
+    for _ in range(100):                       # frozen laws: kappa_hat moves by the rate alone
+        out = ctrl.step(0.01, on_the_curve, adapt=False)
+    assert ctrl.kappa_hat == pytest.approx(1e-3, rel=1e-12)
+    assert out.kappa_est == pytest.approx(ctrl.kappa_hat, rel=1e-12)
+    ctrl.kappa_hat = 0.003                     # a learned step of kappa_hat, then 2 s at rest
+    still = TTCInput(0.0, 0.0, 0.0, 0.0, 20.0, 0.0)
+    for _ in range(200):
+        out = ctrl.step(0.01, still, adapt=False)
+    a = 0.01 / 2.01
+    assert out.kappa_est == pytest.approx(0.003 - (0.003 - 1e-3) * (1.0 - a) ** 200, rel=1e-9)
+    assert 0.0022 < out.kappa_est < 0.0023    # about 1 - 1/e of the step
+    raw = ABSTracker(ABSParams(estimate_time=0.0), VP)
+    big = TTCInput(0.2, 0.01, 0.0, 0.0, 20.0, 0.05)
+    for _ in range(50):
+        assert raw.step(0.01, big).kappa_est == raw.kappa_hat
+
+
 def test_steady_state_output_and_kappa_est():
     """Steady cornering at z = 0 with the estimate at the true curvature: delta_des = delta_ss."""
     from lateral_can.models.vehicle import steady_state
@@ -253,7 +275,7 @@ def test_bad_input_holds_output_and_state(dt, inp):
     good = ctrl.step(0.01, good_inp)
     state = (ctrl.kappa_hat, ctrl.vartheta_hat, ctrl.p_hat)
     bad = ctrl.step(dt, inp)
-    assert not bad.valid and bad.delta_des == good.delta_des and bad.kappa_est == state[0]
+    assert not bad.valid and bad.delta_des == good.delta_des and bad.kappa_est == good.kappa_est
     assert (ctrl.kappa_hat, ctrl.vartheta_hat, ctrl.p_hat) == state
     twin = ABSTracker(ABSParams(), VP)
     twin.step(0.01, good_inp)

@@ -32,6 +32,10 @@ sigma-modification towards the nominal values (ttc.md section 14):
 theta1_hat' in ubar is the rate actually applied
 (after projection, dead zone and ``adapt``): it is the true derivative of alpha2.
 
+The reported curvature estimate (``TTCOutput.kappa_est``) is not kappa_hat itself, which carries
+the cascade's jitter, but kappa_est' = kappa' + (kappa_hat - kappa_est)/``estimate_time``: the
+followed rate passed through, the learned part low-passed (ttc.md section 16; no command uses it).
+
 The feedforward replaces the *nominal* design model's steady state -a22_n*kappa/b2_n,
 so the adaptation can still trim the steady steer (-p_hat*vartheta_hat*kappa_hat) when the
 feedforward's model is off.
@@ -96,6 +100,8 @@ class ABSParams(FrozenParams):
     slip_integral_speed: float = 25.0   # m/s: above it b_hat holds (the under-damped loop of ttc.md s. 9)
     slip_bias_max: float = math.radians(1.0)   # rad, |b_hat| <= slip_bias_max
     min_speed: float = 1.0      # m/s
+    estimate_time: float = 2.0  # s, kappa_est: kappa_hat's learned part low-passed, the followed kappa' passed
+                                #   through (ttc.md section 16; 0: kappa_hat itself)
 
     def __post_init__(self) -> None:
         check_common("abs", self.c1, self.c2, self.c3, self.feedforward, self.slip_reference, self.min_speed,
@@ -117,7 +123,7 @@ class ABSParams(FrozenParams):
                 raise ValueError(f"abs.{name} must be > 0 (math.inf: the law frozen), got {getattr(self, name)!r}")
         if not (_isfinite(self.factor_max) and 0.0 < self.factor_min <= 1.0 <= self.factor_max):
             raise ValueError("abs.factor_max must be finite with factor_min <= 1 <= factor_max")
-        for name in ("dead_zone", "leakage"):
+        for name in ("dead_zone", "leakage", "estimate_time"):
             value = getattr(self, name)
             if not (_isfinite(value) and value >= 0.0):
                 raise ValueError(f"abs.{name} must be >= 0, got {value!r}")
@@ -155,6 +161,7 @@ class ABSTracker:
         self._schedule = (params.schedule_from, params.schedule_to)
         self._bias = (c1 / params.slip_integral_time, params.slip_integral_speed, params.slip_bias_max)
         self._ff_estimate = params.ff_curvature == "estimate"
+        self._estimate_time = params.estimate_time
         self.reset()
 
     def _set_model(self, vehicle: VehicleParams) -> None:
@@ -177,7 +184,7 @@ class ABSTracker:
         k = self._kmax
         vt = self.vartheta_nominal if vartheta_hat is None else vartheta_hat
         p = self.p_nominal if p_hat is None else p_hat
-        self.kappa_hat = min(max(kappa_hat, -k), k)
+        self.kappa_hat = self.kappa_est = min(max(kappa_hat, -k), k)
         self.vartheta_hat = min(max(vt, self._vt_lo), self._vt_hi)
         self.p_hat = min(max(p, self._p_lo), self._p_hi)
         self.slip_bias = 0.0
@@ -213,7 +220,7 @@ class ABSTracker:
         e_y, e_psi, kappa, kappa_rate, v, yaw_rate, beta, _, bank = inp
         if not (_isfinite(e_y + e_psi + kappa + kappa_rate + v + yaw_rate + beta + dt)
                 and dt > 0.0 and v >= self.params.min_speed):
-            return TTCOutput(self.last_delta, False, self.kappa_hat)
+            return TTCOutput(self.last_delta, False, self.kappa_est)
         kh, vth, ph = self.kappa_hat, self.vartheta_hat, self.p_hat
         q = v * v
         k_ff = kh if self._ff_estimate else kappa
@@ -248,6 +255,9 @@ class ABSTracker:
         k_new = kmax if k_new > kmax else (-kmax if k_new < -kmax else k_new)
         kappa_hat_rate = (k_new - kh) / dt
         self.kappa_hat = k_new
+        k_est = self.kappa_est + dt * (kappa_rate if self._follow_rate else 0.0)
+        k_est += dt / (self._estimate_time + dt) * (k_new - k_est)
+        self.kappa_est = k_est = kmax if k_est > kmax else (-kmax if k_est < -kmax else k_est)
         ubar = -z2 - c3 * z3 - vth * phi - k1 * x2 - c12 * (x3 + theta1_hat) - q * kappa_hat_rate
         delta = -ph * ubar / v
         if adapting:
@@ -264,4 +274,4 @@ class ABSTracker:
         design = self._design_gain * k_ff
         delta += ff - design
         self.last_delta = delta
-        return new_tuple(TTCOutput, (delta, True, k_new, 0.5 * (x1 * x1 + z2 * z2 + z3 * z3), ff - design - ph * vth * k_ff))
+        return new_tuple(TTCOutput, (delta, True, k_est, 0.5 * (x1 * x1 + z2 * z2 + z3 * z3), ff - design - ph * vth * k_ff))
