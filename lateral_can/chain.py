@@ -231,6 +231,8 @@ class Chain:
     def step(self, dt: float, inp: ChainInput, adapt: bool = True) -> ChainOutput:
         (yaw_rate, lat_accel, speed, steer_angle, torque_applied, e_y, e_psi, kappa, kappa_rate,
          mode, angle_target, path_age) = inp
+        raw_yaw_rate = yaw_rate
+        yaw_rate -= self.path.yaw_bias         # the gyro's offset, learnt from the camera's heading
         ratio = self._ratio
         give = self._compliance * lat_accel if _isfinite(lat_accel) else 0.0
         delta = steer_angle / ratio - give
@@ -253,7 +255,7 @@ class Chain:
                                            0, NAN))
         if mode == _CASCADE:
             beta, bank = (ekf[0], ekf[3] * self._inv_m) if ekf[5] else (0.0, 0.0)
-            path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, yaw_rate, beta, kappa_rate)
+            path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, raw_yaw_rate, beta, kappa_rate)
             if entered:                        # the merge path from the car to the path starts here
                 m = self.merge.start(path[0], path[1], kappa - yaw_rate / speed if speed > 0.0 else 0.0, speed)
             else:

@@ -181,12 +181,12 @@ def test_serial_runs_repeat_and_dask_gives_the_same_rows(serial_rows):
 
 
 def test_a_case_of_two_drives_is_the_second_run_from_the_first_one_s_learned_state(tmp_path):
-    """The stiffness factor, the ABS TTC and the ABS SAC learn; the second drive starts where the first
+    """The stiffness factor, the ABS TTC, the ABS SAC and the gyro's offset learn; the second drive starts where the first
     ended (as a service restarted between drives loads its state file) and its figures are the row's."""
     (once,) = compare.build_cases([RAMP], ["abs"], ["abs"], [20.0], ["model+30"], duration=4.0)
     (twice,) = compare.build_cases([RAMP], ["abs"], ["abs"], [20.0], ["model+30"], duration=4.0, drives=2)
     first = sim.run(once.spec, once.sim_config())
-    assert set(first.learned["blocks"]) == {"stiffness", "ttc", "sac"}
+    assert set(first.learned["blocks"]) == {"stiffness", "ttc", "sac", "path"}
     second = sim.run(once.spec, once.sim_config(), first.learned)
     row = compare.run_case(twice)
     assert row["drives"] == 2 and row["lat_err_rms_m"] == second.metrics["lat_err_rms_m"]

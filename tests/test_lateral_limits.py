@@ -638,7 +638,7 @@ def test_the_chain_anchors_the_window_every_tick_engaged_or_not():
     theta, v = 10.0 * DEG, 20.0
     lim.reset(theta)
     a_model = lim.step(DT, theta, v, 0.0).lat_accel        # 1.116 m/s^2 on a flat road
-    inp = ChainInput(a_model / v, a_model + 0.4, v, theta, 0.0, mode=Mode.OFF)
+    inp = ChainInput(a_model / v, a_model + 0.4, v, theta, 0.0, mode=Mode.OFF, path_age=math.inf)   # no camera
     for _ in range(300):
         out = chain.step(DT, inp)
     e = lim.correction

@@ -224,7 +224,7 @@ def test_learned_state_is_saved_at_shutdown_and_picked_up_on_restart(tmp_path, c
     caplog.set_level(logging.INFO, "lateral_can.persistence")
     config = load_config(overrides=["controller.ttc=abs", "controller.sac=abs"])
     first = fast_run(config, Lifecycle(store=StateStore(tmp_path)), 6.0)
-    learned = {name: getattr(first.chain, name).learned_state() for name in ("stiffness", "ttc", "sac")}
+    learned = {name: getattr(first.chain, name).learned_state() for name in ("stiffness", "ttc", "sac", "path")}
     saved = decode((tmp_path / STATE_FILE).read_bytes())["blocks"]
     assert {name: b["values"] for name, b in saved.items()} == learned
     ttc, sac = first.chain.ttc, first.chain.sac

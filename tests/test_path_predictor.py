@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import pytest
@@ -81,3 +82,83 @@ def test_the_rate_is_dropped_after_a_gap_until_two_frames_agree():
     assert p.step(0.01, 0.0, 0.0, 0.001 + 7.5e-6, 0.0, 20.0, 0.0, 0.0, 7.5e-4).kappa_rate == 7.5e-4
     assert not p.step(0.01, 0.0, 0.0, 0.001, math.inf, 20.0, 0.0, 0.0, 7.5e-4).valid           # a gap
     assert p.step(0.01, 0.0, 0.0, 0.001, 0.0, 20.0, 0.0, 0.0, 7.5e-4).kappa_rate == 0.0
+
+
+LEARNING = PathPredictorParams(yaw_bias_max=0.035)       # the offset learnt (off by default)
+
+
+def _drive(b, seconds, v=20.0, kappa_of=lambda t: 0.003, heading_noise=0.0, heading_of=lambda t: -0.002,
+           params=LEARNING, seed=0):
+    """A car on the path's curve (yaw rate v*kappa, held 10 ms samples as a gyro gives them), the gyro
+    reading b high, camera frames at 20 Hz with the heading `heading_of` (plus noise); b_hat per second."""
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    p, out = PathPredictor(params), []
+    for k in range(int(round(seconds * 100))):
+        t = k * 0.01
+        t_frame = (k // 5) * 0.05
+        if k % 5 == 0:
+            frame = heading_of(t_frame) + heading_noise * rng.standard_normal(), kappa_of(t_frame)
+        p.step(0.01, 0.0, frame[0], frame[1], (k % 5) * 0.01, v, v * kappa_of(t) + b)
+        if k % 100 == 99:
+            out.append(p.yaw_bias)
+    return p, out
+
+
+def test_the_gyro_offset_is_learnt_from_the_camera_heading():
+    """A gyro 0.5 deg/s high (the robustness sweep's bias-yaw), the camera's heading noise of
+    hil/sensors.py (5e-4 rad): b_hat grows from 0 as the prior fades (75 % at 1 s) and is within 4 %
+    of b from 4 s on (measured on noise seeds 0-2: 0.0058-0.0065 at 1 s, within 2.4 % from 4 s on;
+    b = 0.00873).  With no offset it stays within 3.5e-4 in the first seconds, 1.1e-4 from 5 s on
+    (the two frames' 7e-4 rad of noise over the seconds of frames)."""
+    b = math.radians(0.5)
+    _, per_second = _drive(b, 20.0, heading_noise=5e-4)
+    assert 0.6 * b <= per_second[0] <= 0.85 * b
+    assert all(abs(x - b) <= 0.04 * b for x in per_second[3:])
+    _, none = _drive(0.0, 20.0, heading_noise=5e-4)
+    assert all(abs(x) <= 4e-4 for x in none) and all(abs(x) <= 2e-4 for x in none[4:])
+
+
+def test_a_changing_curve_is_not_taken_for_an_offset():
+    """A ramp of the curvature (7.5e-4 1/(m s) at 30 m/s, ttc-ramp-0.003's): the frames hold kappa, so
+    the raw prediction under-turns by v*dkappa*dt/2 a frame, 5.6e-4 rad/s in all; taken off, b_hat
+    stays below 1.5e-4 (measured 1.1e-4: the ticks' own rectangle rule)."""
+    _, per_second = _drive(0.0, 4.0, v=30.0, kappa_of=lambda t: 7.5e-4 * t)
+    assert all(abs(x) <= 1.5e-4 for x in per_second)
+
+
+def test_a_jump_of_the_camera_heading_teaches_nothing():
+    """The camera's heading jumps by 0.01 rad at 10 s (a re-detection): beyond the gate the frame is
+    not used (b_hat as without the jump); with the gate opened it reads as 0.01 rad / 11 s of offset."""
+    b = math.radians(0.5)
+    jump = lambda t: -0.002 + (0.01 if t >= 10.0 else 0.0)  # noqa: E731
+    _, clean = _drive(b, 12.0)
+    _, gated = _drive(b, 12.0, heading_of=jump)
+    _, opened = _drive(b, 12.0, heading_of=jump, params=dataclasses.replace(LEARNING, yaw_bias_gate=1.0))
+    assert abs(gated[-1] - clean[-1]) <= 1e-5
+    assert opened[-1] - clean[-1] >= 0.5 * 0.01 / 11.0
+
+
+def test_the_gyro_offset_is_learned_state():
+    """Saved and loaded it is the same, weighs a full memory (1 s of frames agreeing with it moves it by
+    under 2 %), is clipped to yaw_bias_max, and a bad value is refused; reset forgets it.  With the
+    default yaw_bias_max = 0 nothing is learnt."""
+    b = math.radians(0.5)
+    p, _ = _drive(b, 10.0)
+    state = p.learned_state()
+    q = PathPredictor(LEARNING)
+    q.load_learned_state(state)
+    assert q.yaw_bias == state["yaw_bias"] == p.yaw_bias
+    for k in range(100):           # 1 s of frames agreeing with the loaded offset's correction
+        q.step(0.01, 0.0, -0.002, 0.003, (k % 5) * 0.01, 20.0, 20.0 * 0.003 + b)
+    assert q.yaw_bias == pytest.approx(state["yaw_bias"], rel=0.02)
+    q.load_learned_state({"yaw_bias": 1.0})
+    assert q.yaw_bias == LEARNING.yaw_bias_max
+    with pytest.raises(ValueError):
+        q.load_learned_state({"yaw_bias": math.nan})
+    q.reset()
+    assert q.yaw_bias == 0.0
+    off = PathPredictor()
+    for k in range(500):
+        off.step(0.01, 0.0, -0.002, 0.003, (k % 5) * 0.01, 20.0, 20.0 * 0.003 + b)
+    assert off.yaw_bias == 0.0

@@ -62,9 +62,9 @@ def test_abs_sac_exports_b_over_j_and_j_and_loads_them_clipped():
 
 
 def test_only_the_adaptive_blocks_are_learning_blocks():
-    assert set(learning_blocks(Chain(ChainParams(ttc="abs", sac="abs")))) == {"stiffness", "ttc", "sac"}
-    assert set(learning_blocks(Chain(ChainParams(ttc="abs", sac="vg_smc")))) == {"stiffness", "ttc"}
-    assert learning_blocks(Chain(ChainParams(ttc="bs", sac="pid"))) == {}      # the BS does not retune
+    assert set(learning_blocks(Chain(ChainParams(ttc="abs", sac="abs")))) == {"stiffness", "ttc", "sac", "path"}
+    assert set(learning_blocks(Chain(ChainParams(ttc="abs", sac="vg_smc")))) == {"stiffness", "ttc", "path"}
+    assert set(learning_blocks(Chain(ChainParams(ttc="bs", sac="pid")))) == {"path"}    # the gyro's offset; the BS does not retune
 
 
 # ---------------------------------------------------------------- the format
@@ -75,7 +75,7 @@ def test_chain_state_round_trips_through_the_file_format_bit_for_bit():
     fresh = Chain(ChainParams(ttc="abs", sac="abs"))
     loaded, notes = import_chain(fresh, decode(encode(state)))
     assert loaded == {"stiffness": {"factor": 1.0}, "ttc": {"vartheta_hat": -150.25, "p_hat": 0.0221},
-                      "sac": {"phi1_hat": 60.5, "p2_hat": 0.061}}
+                      "sac": {"phi1_hat": 60.5, "p2_hat": 0.061}, "path": {"yaw_bias": 0.0}}
     assert notes == []
     assert fresh.sac.phi2_hat == 0.0
     doc = json.loads(encode(state))
@@ -123,14 +123,16 @@ def test_a_block_of_another_type_is_skipped_and_the_others_load():
     state = export_chain(learned_chain(ttc="abs", sac="abs"))
     chain = Chain(ChainParams(ttc="bs", sac="abs"))
     loaded, notes = import_chain(chain, state)
-    assert loaded == {"sac": {"phi1_hat": 60.5, "p2_hat": 0.061}}
+    assert loaded == {"sac": {"phi1_hat": 60.5, "p2_hat": 0.061}, "path": {"yaw_bias": 0.0}}
     assert notes == []
     chain = Chain(ChainParams(ttc="abs", sac="vg_smc"))
     loaded, notes = import_chain(chain, state)
-    assert loaded == {"stiffness": {"factor": 1.0}, "ttc": {"vartheta_hat": -150.25, "p_hat": 0.0221}} and notes == []
+    assert loaded == {"stiffness": {"factor": 1.0}, "ttc": {"vartheta_hat": -150.25, "p_hat": 0.0221},
+                      "path": {"yaw_bias": 0.0}} and notes == []
     state["blocks"]["ttc"]["type"] = "SomethingElse"
     loaded, notes = import_chain(chain, state)
-    assert loaded == {"stiffness": {"factor": 1.0}} and notes == ["ttc: saved for 'SomethingElse', now ABSTracker: skipped"]
+    assert loaded == {"stiffness": {"factor": 1.0}, "path": {"yaw_bias": 0.0}}
+    assert notes == ["ttc: saved for 'SomethingElse', now ABSTracker: skipped"]
 
 
 def test_values_a_block_does_not_know_reject_the_whole_state():

@@ -9,10 +9,11 @@ through the heading reference flipped its sign (yaw inertia -30 % 0.73, model -3
 figures below."""
 
 import dataclasses
+import math
 
 import pytest
 
-from lateral_can import scenarios, sim
+from lateral_can import perturb, scenarios, sim
 from lateral_can.compare import build_cases, run_case
 from lateral_can.sim import failed_criteria
 
@@ -93,3 +94,34 @@ def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
         r = run(seed)
         assert failed_criteria(r) == [] and r.metrics["lat_err_max_m"] <= 0.25, seed
     assert run(4, ["ttc.leakage=0", "ttc.follow_kappa_rate=false"]).metrics["lat_err_max_m"] > 0.5
+
+
+def test_a_gyro_offset_learnt_from_the_camera_keeps_the_bank_estimate():
+    """`bias-yaw` (the gyro 0.5 deg/s high) on bank-13-19: the EKF takes the offset for a bank, 1.15 deg
+    off at most (the issue's target: 1 deg); with the offset learnt from the camera's heading
+    (`path.yaw_bias_max`, docs/derivations/vehicle.md) 0.39 deg, and the learnt offset within 5 % of
+    the emulator's 0.0005 + 0.0087 rad/s (measured: 0.00923)."""
+    spec = scenarios.load("bank-13-19")
+
+    def run(sets):
+        c = scenarios.service_config(spec, None, sets, {})
+        s2, cfg = perturb.apply("bias-yaw", spec, sim.SimConfig(chain=c.chain, safety=c.safety))
+        return sim.run(s2, cfg)
+
+    plain, learnt = run([]), run(["path.yaw_bias_max=0.035"])
+    assert plain.metrics["bank_err_max_deg"] > 1.0 >= 0.5 >= learnt.metrics["bank_err_max_deg"]
+    assert learnt.learned["blocks"]["path"]["values"]["yaw_bias"] == pytest.approx(0.0005 + math.radians(0.5), rel=0.05)
+    assert plain.learned["blocks"]["path"]["values"]["yaw_bias"] == 0.0
+
+
+def test_a_saved_gyro_offset_removes_the_bias_from_the_next_drive():
+    """ttc-ramp-0.003 at 20 m/s, `bias-yaw`, the second of two drives (the service restarted with its
+    state file): lateral RMS 5.8 mm against the nominal's 3.5 without the offset learnt, 3.45 against
+    3.35 mm with it (measured)."""
+    def second(perturbation, sets):
+        (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [20.0], [perturbation], overrides=sets, drives=2)
+        return run_case(case)["lat_err_rms_m"]
+
+    on = ["path.yaw_bias_max=0.035"]
+    assert second("bias-yaw", []) > 1.5 * second("nominal", [])
+    assert second("bias-yaw", on) <= 1.1 * second("nominal", on)

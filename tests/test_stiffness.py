@@ -211,15 +211,16 @@ def test_a_saved_factor_retunes_the_chain_before_the_ttc_loads_its_state():
     assert chain.ekf.vehicle == retuned and chain.ttc.p_nominal == pytest.approx(1.0 / retuned.coefficients().b2)
     chain.ttc.reset(vartheta_hat=1.2 * chain.ttc.vartheta_nominal, p_hat=1.9 * chain.ttc.p_nominal)
     saved = export_chain(chain)
-    assert list(saved["blocks"]) == ["stiffness", "ttc"]
+    assert list(saved["blocks"]) == ["stiffness", "ttc", "path"]
     fresh = stiff_chain()
     loaded, notes = import_chain(fresh, decode(encode(saved)))
-    assert notes == [] and loaded == {"stiffness": {"factor": 0.55}, "ttc": chain.ttc.learned_state()}
+    assert notes == [] and loaded == {"stiffness": {"factor": 0.55}, "ttc": chain.ttc.learned_state(),
+                                      "path": {"yaw_bias": 0.0}}
     assert (fresh.ttc.vartheta_hat, fresh.ttc.p_hat) == (chain.ttc.vartheta_hat, chain.ttc.p_hat)
     assert fresh.ekf.vehicle == chain.ekf.vehicle and fresh.ttc.p_nominal == chain.ttc.p_nominal
     off = Chain(ChainParams(stiffness=StiffnessParams(enabled=False)))   # off: the factor is not loaded, the TTC clips
     loaded, notes = import_chain(off, decode(encode(saved)))
-    assert set(loaded) == {"ttc"} and off.ttc.p_hat == off.ttc._p_hi < chain.ttc.p_hat
+    assert set(loaded) == {"ttc", "path"} and off.ttc.p_hat == off.ttc._p_hi < chain.ttc.p_hat
 
 
 def test_a_reloaded_ttc_is_built_on_the_retuned_model_with_the_old_estimates():

@@ -346,7 +346,9 @@ def test_a_role_back_from_stale_is_not_judged_on_its_stored_value():
         out = []
         for _ in range(int(seconds / DT)):
             steer = 0.5 * math.sin(2.0 * math.pi * 0.5 * car.k * DT)
-            car.values.update(steer_angle=steer, yaw_rate=gain * steer, lat_accel=v * gain * steer)
+            yaw = gain * steer           # the straight lane's heading, as the camera sees it, turns against the car
+            car.values.update(steer_angle=steer, yaw_rate=yaw, lat_accel=v * yaw,
+                              path_heading_error=car.values["path_heading_error"] - yaw * DT)
             out.append(car.tick())
         return out
 

@@ -27,11 +27,31 @@ rate's own noise does not add up over hours either).  A frame that fails, or the
 gap, passes 0 until the next one agrees.  A rate that is garbage or from another path then
 moves the estimate by at most about `rate_tolerance` a frame before it is dropped, and one
 biased or stuck by b by about min(b, rate_tolerance/rate_memory) a second.
+
+The gyro's offset b is learnt from the camera's heading (docs/derivations/vehicle.md, "The yaw
+rate's offset"): carried from one frame to the next with the raw yaw rate and the exact (5.4),
+e_psi' = v*kappa*cos(e_psi - beta)/(1 + kappa*e_y) - psi' (a car 0.2 m off a 40 m/s curve runs a
+curve 1.2e-4 rad/s slower than v*kappa; learnt only while 1 + kappa*e_y > 0.5), e_psi misses the new
+frame by nu = b*(t_k - t_(k-1)) plus the two frames' heading noise, once the half of
+v*(kappa_k - kappa_(k-1))*(t_k - t_(k-1)) that holding kappa_(k-1) over the interval misses of a
+changing curve is taken off (the curvature's noise telescopes as well), so over frames
+
+    b_hat = sum(nu_k) / (E + T0*exp(-E/T0)),   E = sum(t_k - t_(k-1))   (both sums forgetting
+                                                                     over `yaw_bias_memory`)
+
+in which the heading noise telescopes (only the first and the last frame's remain: 7e-4 rad over
+E), and T0 = `yaw_bias_prior` is a prior of no offset that fades as the frames come: b_hat grows
+from 0 (73 % of the frames' mean at E = T0, 94 % at 2 T0, all of it from 5 T0) instead of jumping
+on the first, noisy frames.  Only frames that follow one another, at v >= `yaw_bias_min_speed`,
+missing by at most `yaw_bias_gate` (a glitch or a jump of the lane is not an offset);
+|b_hat| <= `yaw_bias_max` (0, the default: not learnt; vehicle.md says why).  The prediction, and
+the chain's every block, use the yaw rate minus b_hat; b_hat is learned state.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -44,6 +64,13 @@ class PathPredictorParams(FrozenParams):
     rate_tolerance: float = 2e-4    # 1/m, what kappa' may miss of the curvature's change (7 sigma of a frame's
                                     #   difference with hil/sensors.py's noise)
     rate_memory: float = 10.0       # s, leak of the integrated check (a rate bias over tolerance/memory: dropped)
+    yaw_bias_memory: float = 60.0   # s, forgetting of the gyro offset's sums (a MEMS offset drifts with temperature)
+    yaw_bias_prior: float = 1.0     # s, the fading prior of no offset (b_hat 73 % of the frames' mean at 1 s in)
+    yaw_bias_gate: float = 3e-3     # rad, a frame missing the raw prediction by more teaches nothing (4 sigma of
+                                    #   two frames' heading noise, hil/sensors.py)
+    yaw_bias_max: float = 0.0       # rad/s, |b_hat| bound; 0: not learnt (the default: docs/derivations/vehicle.md;
+                                    #   0.035, 2 deg/s, for a MEMS gyro's offset)
+    yaw_bias_min_speed: float = 5.0     # m/s
 
     def __post_init__(self) -> None:
         if not (isfinite(self.max_age) and self.max_age > 0.0):
@@ -52,6 +79,13 @@ class PathPredictorParams(FrozenParams):
             raise ValueError("path.rate_tolerance must be >= 0")
         if not self.rate_memory > 0.0:
             raise ValueError("path.rate_memory must be > 0 (inf: no leak)")
+        if not self.yaw_bias_memory > 0.0:
+            raise ValueError("path.yaw_bias_memory must be > 0 (inf: no forgetting)")
+        if not (isfinite(self.yaw_bias_prior) and self.yaw_bias_prior > 0.0):
+            raise ValueError("path.yaw_bias_prior must be > 0")
+        for name in ("yaw_bias_gate", "yaw_bias_max", "yaw_bias_min_speed"):
+            if not (isfinite(getattr(self, name)) and getattr(self, name) >= 0.0):
+                raise ValueError(f"path.{name} must be finite and >= 0")
 
 
 class PathEstimate(NamedTuple):
@@ -70,27 +104,64 @@ class PathPredictor:
         self.e_y = 0.0
         self.e_psi = 0.0
         self.kappa_rate = 0.0
+        self.yaw_bias = 0.0                   # rad/s, the gyro's offset b_hat
+        self._raw_psi = 0.0                   # e_psi carried with the raw yaw rate
+        self._missed = self._spanned = 0.0    # rad, s: the offset's sums
         self._age = float("inf")
         self._frame = (float("nan"), 0.0)     # the last frame's (kappa, kappa')
         self._drift = 0.0                     # 1/m, what the curvature's changes missed of the followed rates, summed
 
     def step(self, dt: float, e_y: float, e_psi: float, kappa: float, age: float,
              v: float, yaw_rate: float, beta: float = 0.0, kappa_rate: float = 0.0) -> PathEstimate:
-        """age: time since the frame carrying (e_y, e_psi, kappa, kappa_rate) was received, s."""
+        """age: time since the frame carrying (e_y, e_psi, kappa, kappa_rate) was received, s;
+        yaw_rate: the gyro's, raw (the prediction subtracts b_hat)."""
         if not (dt > 0.0 and 0.0 <= age <= self.params.max_age
                 and isfinite(e_y + e_psi + kappa + v + yaw_rate + beta + kappa_rate)):
             self._age = float("inf")
             self.kappa_rate = 0.0
             return new_tuple(PathEstimate, (e_y, e_psi, False, 0.0))
+        curve, slip = 1.0 + kappa * self.e_y, self.e_psi - beta    # the exact (5.4) for the offset: off the
+        along = v * math.cos(slip) / curve if curve > 0.5 and isfinite(slip) else math.nan   # path, a longer curve
+        raw_turn = along * kappa - yaw_rate
         if age < self._age + 0.5 * dt:  # a new frame (the old one would be dt older): start from it
-            self._check_rate(self._age + dt - age, kappa, kappa_rate)
-            self.e_y, self.e_psi, span = e_y, e_psi, age
+            elapsed = self._age + dt - age
+            held = along * (kappa - self._frame[0]) * elapsed * 0.5     # what holding the last frame's kappa missed
+            self._learn_bias(elapsed, e_psi + raw_turn * age - (self._raw_psi + raw_turn * dt) - held, v)
+            self._check_rate(elapsed, kappa, kappa_rate)
+            self.e_y, self.e_psi, self._raw_psi, span = e_y, e_psi, e_psi, age
         else:
             span = dt
         self._age = age
         self.e_y += v * (self.e_psi - beta) * span
-        self.e_psi += (v * kappa - yaw_rate) * span
+        self.e_psi += (v * kappa - yaw_rate + self.yaw_bias) * span
+        self._raw_psi += raw_turn * span
         return new_tuple(PathEstimate, (self.e_y, self.e_psi, True, self.kappa_rate))
+
+    def _learn_bias(self, elapsed: float, miss: float, v: float) -> None:
+        """A new frame, ``elapsed`` s after the last, missing the raw prediction by ``miss`` rad."""
+        p = self.params
+        if not (elapsed <= p.max_age and v >= p.yaw_bias_min_speed and abs(miss) <= p.yaw_bias_gate):   # NaN: no
+            return
+        keep = math.exp(-elapsed / p.yaw_bias_memory)
+        self._missed = self._missed * keep + miss
+        self._spanned = self._spanned * keep + elapsed
+        spanned, prior, bound = self._spanned, p.yaw_bias_prior, p.yaw_bias_max
+        b = self._missed / (spanned + prior * math.exp(-spanned / prior))
+        self.yaw_bias = bound if b > bound else (-bound if b < -bound else b)
+
+    def learned_state(self) -> dict[str, float]:
+        """The gyro's offset b_hat (rad/s)."""
+        return {"yaw_bias": self.yaw_bias}
+
+    def load_learned_state(self, state: Mapping[str, float]) -> None:
+        """Start from an earlier offset (within +-yaw_bias_max), weighted as a full memory of frames."""
+        b, p = float(state["yaw_bias"]), self.params
+        if not isfinite(b):
+            raise ValueError(f"path learned state must be a finite yaw_bias, got {b!r}")
+        self.reset()
+        self.yaw_bias = min(max(b, -p.yaw_bias_max), p.yaw_bias_max)
+        self._spanned = p.yaw_bias_memory if isfinite(p.yaw_bias_memory) else 1e6
+        self._missed = self.yaw_bias * self._spanned
 
     def _check_rate(self, elapsed: float, kappa: float, kappa_rate: float) -> None:
         """A new frame, ``elapsed`` s after the last one was captured (inf: none): pass its kappa' on
