@@ -23,7 +23,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -223,13 +223,20 @@ def within_limits(case: Case, demand: tuple[float, float]) -> bool:
 # ---------------------------------------------------------------- running
 
 
-def run_case(case: Case) -> Row:
-    """One case to its row (deterministic but for wall_s)."""
-    t0 = time.perf_counter()
-    config, learned = case.sim_config(), None
+def drive_results(case: Case, config: SimConfig | None = None) -> Iterator[SimResult]:
+    """The case's drives in a row, each from the learned state the one before left (what restarting
+    the service between drives does), on the case's configuration or on ``config`` (another noise seed)."""
+    config, learned = config or case.sim_config(), None
     for _ in range(case.drives):
         result = run(case.spec, config, learned)
         learned = result.learned
+        yield result
+
+
+def run_case(case: Case) -> Row:
+    """One case to its row, the last drive's (deterministic but for wall_s)."""
+    t0 = time.perf_counter()
+    *_, result = drive_results(case)
     wall = time.perf_counter() - t0
     failed = [k for k, bound in result.scenario.criteria.items() if not (result.metrics.get(k, math.nan) <= bound)]
     demand = road_demand(case.spec, case.dt)

@@ -14,7 +14,7 @@ import math
 import pytest
 
 from lateral_can import perturb, scenarios, sim
-from lateral_can.compare import build_cases, run_case
+from lateral_can.compare import build_cases, drive_results, run_case
 from lateral_can.sim import failed_criteria
 
 CASES = [("ttc-ramp-0.003", 30.0, "mass-30"), ("ttc-ramp-0.003", 30.0, "cornering+30"),
@@ -52,18 +52,13 @@ def test_frozen_plant_laws_keep_a_60_ms_late_eps_on_the_path_drive_after_drive()
     median 0.81 m, 0.23-0.90 m); with vartheta and p frozen at nominal the median drive holds 0.064 m,
     but +60 ms is the edge of the cascade's margin and two of the nine drives cycle (0.32, 0.33 m; on
     seeds 0-5, 3 of 21 over 0.1 m, 4 with the seed's constant-curvature law; ttc.md sections 13, 15)."""
-    (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [10.0], ["delay+60"])
-    (frozen_case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [10.0], ["delay+60"], overrides=FROZEN)
+    (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [10.0], ["delay+60"], drives=3)
+    (frozen_case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [10.0], ["delay+60"], overrides=FROZEN,
+                                 drives=3)
 
     def drives(c):
-        out = []
-        for seed in (c.seed, 0, 1):
-            config, learned = dataclasses.replace(c.sim_config(), seed=seed), None
-            for _ in range(3):
-                r = sim.run(c.spec, config, learned)
-                learned = r.learned
-                out.append(r.metrics["lat_err_rms_m"])
-        return sorted(out)
+        return sorted(r.metrics["lat_err_rms_m"] for seed in (c.seed, 0, 1)
+                      for r in drive_results(c, dataclasses.replace(c.sim_config(), seed=seed)))
     assert drives(frozen_case)[4] < 0.1 and drives(case)[4] > 0.5
 
 

@@ -12,7 +12,7 @@ from test_ttc_bs import CO, VP, inside, lateral_errors, never_increases, ramp, r
 
 from lateral_can import sim
 from lateral_can.chain import Chain
-from lateral_can.compare import build_cases
+from lateral_can.compare import build_cases, drive_results
 from lateral_can.control.feedforward import SteadyStateGains
 from lateral_can.control.interfaces import TTCInput
 from lateral_can.control.ttc_abs import SEED_PARAMS, ABSParams, ABSTracker
@@ -399,11 +399,9 @@ def test_drive_after_drive_on_a_wrong_model_p_hat_stays_near_nominal():
     def sixth(sets: list[str]) -> float:
         """p_hat over nominal after the sixth drive."""
         (case,) = build_cases([_RAMP], ["abs"], ["vg_smc"], [30.0], ["model+30"],
-                              overrides=[*sets, "stiffness.enabled=false"])
-        learned = None
-        for _ in range(6):
-            learned = sim.run(case.spec, case.sim_config(), learned).learned
-        return learned["blocks"]["ttc"]["values"]["p_hat"] / Chain(case.chain).ttc.p_nominal
+                              overrides=[*sets, "stiffness.enabled=false"], drives=6)
+        *_, sixth_drive = drive_results(case)
+        return sixth_drive.learned["blocks"]["ttc"]["values"]["p_hat"] / Chain(case.chain).ttc.p_nominal
     assert sixth(["ttc.leakage=0.05", "ttc.follow_kappa_rate=false"]) > 1.15
     assert sixth(["ttc.leakage=0.05"]) < 1.1
     assert sixth([]) < 1.03
