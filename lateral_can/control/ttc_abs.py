@@ -247,7 +247,8 @@ class ABSTracker:
         outside = (x1 * x1 + z2 * z2 + z3 * z3) > self._dz2
         adapting = adapt and outside
         kmax = self._kmax
-        rate = kappa_rate if self._follow_rate else 0.0      # kappa_hat' = kappa' + the law's (section 15)
+        followed = kappa_rate if self._follow_rate else 0.0  # kappa_hat' = kappa' + the law's (section 15)
+        rate = followed
         if adapting:
             g1 = self._g1 if v <= self._l1_speed else self._g1 * self._l1_speed / v
             rate += g1 * (z2 + c12 * z3) / q
@@ -255,7 +256,7 @@ class ABSTracker:
         k_new = kmax if k_new > kmax else (-kmax if k_new < -kmax else k_new)
         kappa_hat_rate = (k_new - kh) / dt
         self.kappa_hat = k_new
-        k_est = self.kappa_est + dt * (kappa_rate if self._follow_rate else 0.0)
+        k_est = self.kappa_est + dt * followed
         k_est += dt / (self._estimate_time + dt) * (k_new - k_est)
         self.kappa_est = k_est = kmax if k_est > kmax else (-kmax if k_est < -kmax else k_est)
         ubar = -z2 - c3 * z3 - vth * phi - k1 * x2 - c12 * (x3 + theta1_hat) - q * kappa_hat_rate

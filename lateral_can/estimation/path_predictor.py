@@ -98,6 +98,7 @@ class PathEstimate(NamedTuple):
 class PathPredictor:
     def __init__(self, params: PathPredictorParams = PathPredictorParams()) -> None:
         self.params = params
+        self._learning = params.yaw_bias_max > 0.0     # off: no raw prediction carried, b_hat stays 0
         self.reset()
 
     def reset(self) -> None:
@@ -120,21 +121,26 @@ class PathPredictor:
             self._age = float("inf")
             self.kappa_rate = 0.0
             return new_tuple(PathEstimate, (e_y, e_psi, False, 0.0))
-        curve, slip = 1.0 + kappa * self.e_y, self.e_psi - beta    # the exact (5.4) for the offset: off the
-        along = v * math.cos(slip) / curve if curve > 0.5 and isfinite(slip) else math.nan   # path, a longer curve
-        raw_turn = along * kappa - yaw_rate
+        learning, along, raw_turn = self._learning, 0.0, 0.0
+        if learning:
+            curve, slip = 1.0 + kappa * self.e_y, self.e_psi - beta    # the exact (5.4) for the offset: off the
+            along = v * math.cos(slip) / curve if curve > 0.5 and isfinite(slip) else math.nan   # path, longer
+            raw_turn = along * kappa - yaw_rate
         if age < self._age + 0.5 * dt:  # a new frame (the old one would be dt older): start from it
             elapsed = self._age + dt - age
-            held = along * (kappa - self._frame[0]) * elapsed * 0.5     # what holding the last frame's kappa missed
-            self._learn_bias(elapsed, e_psi + raw_turn * age - (self._raw_psi + raw_turn * dt) - held, v)
+            if learning:
+                held = along * (kappa - self._frame[0]) * elapsed * 0.5     # what holding the last kappa missed
+                self._learn_bias(elapsed, e_psi + raw_turn * age - (self._raw_psi + raw_turn * dt) - held, v)
+                self._raw_psi = e_psi
             self._check_rate(elapsed, kappa, kappa_rate)
-            self.e_y, self.e_psi, self._raw_psi, span = e_y, e_psi, e_psi, age
+            self.e_y, self.e_psi, span = e_y, e_psi, age
         else:
             span = dt
         self._age = age
         self.e_y += v * (self.e_psi - beta) * span
         self.e_psi += (v * kappa - yaw_rate + self.yaw_bias) * span
-        self._raw_psi += raw_turn * span
+        if learning:
+            self._raw_psi += raw_turn * span
         return new_tuple(PathEstimate, (self.e_y, self.e_psi, True, self.kappa_rate))
 
     def _learn_bias(self, elapsed: float, miss: float, v: float) -> None:
