@@ -42,6 +42,21 @@ def test_off_mode_estimates_and_sends_no_torque():
     assert out.ekf.valid and math.isfinite(out.beta) and math.isfinite(out.disturbance)
 
 
+@pytest.mark.parametrize("mode", [Mode.OFF, Mode.ANGLE])
+def test_the_gyro_offset_is_learnt_while_the_chain_does_not_steer_the_path(mode):
+    """The driver on a straight road (or angle mode), the gyro 0.5 deg/s high, camera frames at 20 Hz:
+    the path predictor learns the offset engaged or not (the estimates a replay sees are the live
+    run's), within 5 % after 10 s; with path.yaw_bias_max = 0 nothing is learnt."""
+    b = math.radians(0.5)
+    chains = Chain(), Chain(ChainParams(path=dataclasses.replace(ChainParams().path, yaw_bias_max=0.0)))
+    for k in range(1000):
+        x = ChainInput(b, 0.0, 20.0, 0.0, 0.0, 0.1, 0.001, 0.0, 0.0, mode, 0.0, (k % 5) * 0.01)
+        for chain in chains:
+            chain.step(0.01, x)
+    assert chains[0].path.yaw_bias == pytest.approx(b, rel=0.05)
+    assert chains[1].path.yaw_bias == 0.0
+
+
 def test_angle_mode_uses_the_request_not_the_path():
     chain = Chain()
     outs = [chain.step(0.01, x) for x in drive(mode=Mode.ANGLE, angle_target=0.5)]

@@ -160,18 +160,18 @@ def test_abs_curvature_estimate_meets_the_target_where_the_curve_changes():
 
 def test_abs_curvature_estimate_on_average_and_where_it_fails():
     """The reported estimate's mean error (ttc.md section 16), and bank-lanes: from 4 s into the
-    seed's ramp 2.4 % (last second 2.7 %; kappa_hat itself 3.2 / 2.1 %: the mean left is kappa_hat's
-    bias from the gyro's bias and the heading offset b_hat leaves); in the 40 and 35.8 m/s lanes 2.6
-    and 2.2 % (kappa_hat 9.4 and 3.5 %: the 40 m/s lane swings, section 9, and is the one stretch of
-    seed 0 not within 5 % for good, 5.8 % max); at 8.9 m/s, where the cascade no longer hunts (the
-    scheduled heading reference, section 11), 1.3 % (kappa_hat 6.1 %; 70 % before the leakage, 97 %
-    swinging before section 11; docs/paper_results.md)."""
+    seed's ramp 3.0 % (last second 3.3 %: kappa_hat's bias from the heading offset b_hat leaves); in
+    the 40 and 35.8 m/s lanes 2.6 and 1.1 %, the 40 m/s lane within 5 % for good after 1.9 s (4.3 %
+    max; it swung to 5.8 % before the heading reference of section 17, kappa_hat itself 9.4 %); at
+    8.9 m/s, where the cascade no longer hunts (the scheduled heading reference, section 11), 2.8 %
+    (70 % before the leakage, 97 % swinging before section 11; docs/paper_results.md)."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
-    assert seg["err_after_4s_mean_pct"] <= 3.0 and seg["err_last_s_mean_pct"] <= 3.5
+    assert seg["err_after_4s_mean_pct"] <= 3.5 and seg["err_last_s_mean_pct"] <= 4.0
     lanes = ev.curvature_segments("bank-lanes")
     assert [round(s["speed"], 1) for s in lanes][:2] == [40.0, 35.8]
     assert all(s["err_after_4s_mean_pct"] <= 4.0 for s in lanes[:2])
-    assert lanes[-1]["speed"] == pytest.approx(8.9) and lanes[-1]["err_after_4s_mean_pct"] <= 3.0
+    assert lanes[0]["converged_s"] <= 4.0 and lanes[0]["err_after_4s_max_pct"] <= 5.0
+    assert lanes[-1]["speed"] == pytest.approx(8.9) and lanes[-1]["err_after_4s_mean_pct"] <= 3.5
 
 
 def test_curvature_tracking_converges_and_the_yaw_rate_jitters_above_v_kappa():

@@ -84,7 +84,7 @@ def test_the_rate_is_dropped_after_a_gap_until_two_frames_agree():
     assert p.step(0.01, 0.0, 0.0, 0.001, 0.0, 20.0, 0.0, 0.0, 7.5e-4).kappa_rate == 0.0
 
 
-LEARNING = PathPredictorParams(yaw_bias_max=0.035)       # the offset learnt (off by default)
+LEARNING = PathPredictorParams(yaw_bias_max=0.035)       # the offset learnt (the default bound, spelt out)
 
 
 def _drive(b, seconds, v=20.0, kappa_of=lambda t: 0.003, heading_noise=0.0, heading_of=lambda t: -0.002,
@@ -99,7 +99,7 @@ def _drive(b, seconds, v=20.0, kappa_of=lambda t: 0.003, heading_noise=0.0, head
         t_frame = (k // 5) * 0.05
         if k % 5 == 0:
             frame = heading_of(t_frame) + heading_noise * rng.standard_normal(), kappa_of(t_frame)
-        p.step(0.01, 0.0, frame[0], frame[1], (k % 5) * 0.01, v, v * kappa_of(t) + b)
+        p.observe(0.01, 0.0, frame[0], frame[1], (k % 5) * 0.01, v, v * kappa_of(t) + b)
         if k % 100 == 99:
             out.append(p.yaw_bias)
     return p, out
@@ -139,10 +139,29 @@ def test_a_jump_of_the_camera_heading_teaches_nothing():
     assert opened[-1] - clean[-1] >= 0.5 * 0.01 / 11.0
 
 
+def test_the_offset_learns_in_observe_and_bad_input_forgets_the_frame():
+    """step() predicts and learns nothing; observe() learns; a NaN or a stale frame in observe()
+    neither raises nor moves b_hat, and the frame after it starts a new interval."""
+    b = math.radians(0.5)
+    stepped, observed = PathPredictor(LEARNING), PathPredictor(LEARNING)
+    for k in range(300):
+        args = (0.01, 0.0, -0.002, 0.003, (k % 5) * 0.01, 20.0, 20.0 * 0.003 + b)
+        stepped.step(*args)
+        observed.observe(*args)
+    assert stepped.yaw_bias == 0.0 and observed.yaw_bias > 0.5 * b
+    learnt = observed.yaw_bias
+    for bad in ((0.01, math.nan, -0.002, 0.003, 0.0, 20.0, 0.06), (0.01, 0.0, -0.002, 0.003, 1.0, 20.0, 0.06),
+                (0.01, 0.0, -0.002, 0.003, 0.0, 20.0, math.inf), (0.0, 0.0, -0.002, 0.003, 0.0, 20.0, 0.06)):
+        observed.observe(*bad)
+        assert observed.yaw_bias == learnt
+    observed.observe(0.01, 0.0, 0.05, 0.003, 0.0, 20.0, 20.0 * 0.003 + b)   # the first frame after: no interval
+    assert observed.yaw_bias == learnt
+
+
 def test_the_gyro_offset_is_learned_state():
     """Saved and loaded it is the same, weighs a full memory (1 s of frames agreeing with it moves it by
-    under 2 %), is clipped to yaw_bias_max, and a bad value is refused; reset forgets it.  With the
-    default yaw_bias_max = 0 nothing is learnt."""
+    under 2 %), is clipped to yaw_bias_max, and a bad value is refused; reset forgets it.  With
+    yaw_bias_max = 0 nothing is learnt; the default learns."""
     b = math.radians(0.5)
     p, _ = _drive(b, 10.0)
     state = p.learned_state()
@@ -150,7 +169,7 @@ def test_the_gyro_offset_is_learned_state():
     q.load_learned_state(state)
     assert q.yaw_bias == state["yaw_bias"] == p.yaw_bias
     for k in range(100):           # 1 s of frames agreeing with the loaded offset's correction
-        q.step(0.01, 0.0, -0.002, 0.003, (k % 5) * 0.01, 20.0, 20.0 * 0.003 + b)
+        q.observe(0.01, 0.0, -0.002, 0.003, (k % 5) * 0.01, 20.0, 20.0 * 0.003 + b)
     assert q.yaw_bias == pytest.approx(state["yaw_bias"], rel=0.02)
     q.load_learned_state({"yaw_bias": 1.0})
     assert q.yaw_bias == LEARNING.yaw_bias_max
@@ -158,7 +177,9 @@ def test_the_gyro_offset_is_learned_state():
         q.load_learned_state({"yaw_bias": math.nan})
     q.reset()
     assert q.yaw_bias == 0.0
-    off = PathPredictor()
+    off, default = PathPredictor(PathPredictorParams(yaw_bias_max=0.0)), PathPredictor()
     for k in range(500):
-        off.step(0.01, 0.0, -0.002, 0.003, (k % 5) * 0.01, 20.0, 20.0 * 0.003 + b)
+        for predictor in (off, default):
+            predictor.observe(0.01, 0.0, -0.002, 0.003, (k % 5) * 0.01, 20.0, 20.0 * 0.003 + b)
     assert off.yaw_bias == 0.0
+    assert default.yaw_bias == pytest.approx(b, rel=0.05)

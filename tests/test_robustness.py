@@ -75,10 +75,10 @@ def test_the_bs_holds_a_60_ms_late_eps_on_every_seed(scenario, speed, bound):
 
 def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
     """The 40 m/s lane's cycling (ttc.md section 9) once left seeds 3 and 4 0.31 / 0.95 m off the
-    path; the leak of p_hat (section 14) held seeds 1-5 at 0.29, 0.19, 0.26, 0.27, 0.22 m, within the
-    scenario's 0.3 m, and with the curvature estimate following the path's rate (section 15) they
-    peak at 0.070, 0.140, 0.122, 0.171, 0.191 m, with or without the leak (measured); with neither,
-    seed 4 still cycles (1.01 m)."""
+    path; the leak of p_hat (section 14) and the curvature rate followed (section 15) held them within
+    the scenario's 0.3 m.  With the heading reference on the low-passed curvature estimate (section
+    17) and the gyro's offset learnt, seeds 1-5 peak at 0.088, 0.114, 0.115, 0.138, 0.140 m, lateral RMS
+    0.017-0.027 m (measured); on kappa_hat itself (estimate_time = 0) seed 3 swings to 0.200 m, RMS 0.050."""
     spec = scenarios.load("bank-lanes")
 
     def run(seed, sets=()):
@@ -87,15 +87,16 @@ def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
 
     for seed in range(1, 6):
         r = run(seed)
-        assert failed_criteria(r) == [] and r.metrics["lat_err_max_m"] <= 0.25, seed
-    assert run(4, ["ttc.leakage=0", "ttc.follow_kappa_rate=false"]).metrics["lat_err_max_m"] > 0.5
+        assert failed_criteria(r) == [] and r.metrics["lat_err_max_m"] <= 0.16, seed
+        assert r.metrics["lat_err_rms_m"] <= 0.03, seed
+    assert run(3, ["ttc.estimate_time=0"]).metrics["lat_err_rms_m"] > 0.04
 
 
 def test_a_gyro_offset_learnt_from_the_camera_keeps_the_bank_estimate():
-    """`bias-yaw` (the gyro 0.5 deg/s high) on bank-13-19: the EKF takes the offset for a bank, 1.15 deg
-    off at most (the issue's target: 1 deg); with the offset learnt from the camera's heading
-    (`path.yaw_bias_max`, docs/derivations/vehicle.md) 0.39 deg, and the learnt offset within 5 % of
-    the emulator's 0.0005 + 0.0087 rad/s (measured: 0.00923)."""
+    """`bias-yaw` (the gyro 0.5 deg/s high) on bank-13-19: with the offset not learnt
+    (`path.yaw_bias_max = 0`) the EKF takes it for a bank, 1.15 deg off at most (the issue's target:
+    1 deg); learnt from the camera's heading (the default, docs/derivations/vehicle.md) 0.39 deg, and
+    the learnt offset within 5 % of the emulator's 0.0005 + 0.0087 rad/s (measured: 0.00923)."""
     spec = scenarios.load("bank-13-19")
 
     def run(sets):
@@ -103,7 +104,7 @@ def test_a_gyro_offset_learnt_from_the_camera_keeps_the_bank_estimate():
         s2, cfg = perturb.apply("bias-yaw", spec, sim.SimConfig(chain=c.chain, safety=c.safety))
         return sim.run(s2, cfg)
 
-    plain, learnt = run([]), run(["path.yaw_bias_max=0.035"])
+    plain, learnt = run(["path.yaw_bias_max=0"]), run([])
     assert plain.metrics["bank_err_max_deg"] > 1.0 >= 0.5 >= learnt.metrics["bank_err_max_deg"]
     assert learnt.learned["blocks"]["path"]["values"]["yaw_bias"] == pytest.approx(0.0005 + math.radians(0.5), rel=0.05)
     assert plain.learned["blocks"]["path"]["values"]["yaw_bias"] == 0.0
@@ -117,6 +118,6 @@ def test_a_saved_gyro_offset_removes_the_bias_from_the_next_drive():
         (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [20.0], [perturbation], overrides=sets, drives=2)
         return run_case(case)["lat_err_rms_m"]
 
-    on = ["path.yaw_bias_max=0.035"]
-    assert second("bias-yaw", []) > 1.5 * second("nominal", [])
-    assert second("bias-yaw", on) <= 1.1 * second("nominal", on)
+    off = ["path.yaw_bias_max=0"]
+    assert second("bias-yaw", off) > 1.5 * second("nominal", off)
+    assert second("bias-yaw", []) <= 1.1 * second("nominal", [])

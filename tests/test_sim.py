@@ -79,15 +79,16 @@ def test_recorder_columns():
 def test_a_nominal_scenario_fails_when_the_controller_stops_steering():
     """bank-lanes on the public-road plausibility allowance (1.5 m/s^2, about 9 deg): at 38 deg and
     40 m/s the accelerometer reads about 0 in the curve while v * yaw rate is 6 m/s^2, the 2-of-3
-    vote flags it, the supervisor hands over and the car leaves the lane (14.5 m).  Its criteria
+    vote flags it, the supervisor hands over and the car leaves its lane (3.4 m off the path: more than
+    half a 3.5 m lane).  Its criteria
     used to be the estimates' only, so it passed; the implicit disengaged_s <= 0 of a nominal
     scenario and its lat_err_max_m catch it.  With the scenario's settings (a test track's
-    bank_accel = 6.3 m/s^2) it steers throughout: measured 0.218 m off at most (the 40 m/s lane's
-    swing, ttc.md section 9; 0.07-0.19 m on noise seeds 1-5, tests/test_robustness.py)."""
+    bank_accel = 6.3 m/s^2) it steers throughout: measured 0.120 m off at most (the 40 m/s lane, ttc.md
+    section 9; 0.088-0.140 m on noise seeds 1-5, tests/test_robustness.py)."""
     spec = load("bank-lanes")
     assert spec["settings"] == {"plausibility": {"bank_accel": 6.3}}
     road = run(spec, SimConfig())
-    assert road.metrics["disengaged_s"] >= 60.0 and road.metrics["lat_err_max_m"] > 5.0
+    assert road.metrics["disengaged_s"] >= 60.0 and road.metrics["lat_err_max_m"] > 2.0
     assert {f.split(" ")[0] for f in failed_criteria(road)} == {"disengaged_s", "lat_err_max_m"}
     config = service_config(spec)
     track = run(spec, SimConfig(chain=config.chain, safety=config.safety))

@@ -244,6 +244,24 @@ def test_reported_estimate_passes_the_rate_and_low_passes_the_learning():
         assert raw.step(0.01, big).kappa_est == raw.kappa_hat
 
 
+def test_the_heading_reference_reads_the_reported_estimate():
+    """ttc.md section 17: beta_ss is B(v)*kappa_est, not B(v)*kappa_hat.  At 40 m/s (beta_ss's weight
+    1), kappa_est moved by d with kappa_hat held gives the command of e_psi moved by B(v)*d
+    (x2 = v*(e_psi - beta_ref)); moving kappa_hat instead does not."""
+    v, d = 40.0, 1e-3
+    slope = SteadyStateGains(VP).b0 + SteadyStateGains(VP).b1 * v * v
+
+    def command(e_psi, est=0.003, hat=0.003):
+        ctrl = ABSTracker(ABSParams(), VP)
+        ctrl.kappa_hat, ctrl.kappa_est = hat, est
+        return ctrl.step(0.01, TTCInput(0.05, e_psi, 0.003, 0.0, v, v * 0.003), adapt=False).delta_des
+
+    assert ABSTracker(ABSParams(), VP).slip_weight(v) == 1.0
+    assert command(0.01, est=0.003 + d) == pytest.approx(command(0.01 - slope * d), abs=1e-12)
+    assert command(0.01, est=0.003 + d) != pytest.approx(command(0.01), abs=1e-6)
+    assert command(0.01, hat=0.003 + d) != pytest.approx(command(0.01 - slope * d), abs=1e-6)
+
+
 def test_steady_state_output_and_kappa_est():
     """Steady cornering at z = 0 with the estimate at the true curvature: delta_des = delta_ss."""
     from lateral_can.models.vehicle import steady_state

@@ -32,16 +32,18 @@ sigma-modification towards the nominal values (ttc.md section 14):
 theta1_hat' in ubar is the rate actually applied
 (after projection, dead zone and ``adapt``): it is the true derivative of alpha2.
 
-The reported curvature estimate (``TTCOutput.kappa_est``) is not kappa_hat itself, which carries
-the cascade's jitter, but kappa_est' = kappa' + (kappa_hat - kappa_est)/``estimate_time``: the
-followed rate passed through, the learned part low-passed (ttc.md section 16; no command uses it).
+The curvature estimate (``TTCOutput.kappa_est``) is not kappa_hat itself, which carries the
+cascade's jitter, but kappa_est' = kappa' + (kappa_hat - kappa_est)/``estimate_time``: the followed
+rate passed through, the learned part low-passed (ttc.md section 16).  The heading reference's
+beta_ss reads it too (section 17): on kappa_hat the reference closed a fast loop through the
+estimate's jitter that nearly tripled the curvature loop's gain at 40 m/s.
 
 The feedforward replaces the *nominal* design model's steady state -a22_n*kappa/b2_n,
 so the adaptation can still trim the steady steer (-p_hat*vartheta_hat*kappa_hat) when the
 feedforward's model is off.
 
 Heading reference x2 = v*(e_psi - beta_ref - b_hat): beta_ref "scheduled" (ttc.md section 11)
-is beta_ss(kappa_hat) where that keeps the curvature loop's sign through z3 and the EKF's beta
+is beta_ss(kappa_est) where that keeps the curvature loop's sign through z3 and the EKF's beta
 below about 10 m/s; b_hat' = -(c1/(T*v))*x1 up to 25 m/s (section 12) removes the steady offset
 x1 = -v*(beta - beta_ref)/c1 that any error of beta_ref leaves.  b_hat runs while ``integrate``
 (None: as ``adapt``) and outside the dead zone: the chain holds it only while the lateral limiter's
@@ -100,8 +102,8 @@ class ABSParams(FrozenParams):
     slip_integral_speed: float = 25.0   # m/s: above it b_hat holds (the under-damped loop of ttc.md s. 9)
     slip_bias_max: float = math.radians(1.0)   # rad, |b_hat| <= slip_bias_max
     min_speed: float = 1.0      # m/s
-    estimate_time: float = 2.0  # s, kappa_est: kappa_hat's learned part low-passed, the followed kappa' passed
-                                #   through (ttc.md section 16; 0: kappa_hat itself)
+    estimate_time: float = 2.0  # s, kappa_est (reported, and beta_ss's): kappa_hat's learned part low-passed,
+                                #   the followed kappa' passed through (ttc.md sections 16, 17; 0: kappa_hat)
 
     def __post_init__(self) -> None:
         check_common("abs", self.c1, self.c2, self.c3, self.feedforward, self.slip_reference, self.min_speed,
@@ -229,10 +231,10 @@ class ABSTracker:
             beta_ref = beta
         elif slip == 0:
             beta_ref = 0.0
-        else:                                   # beta_ss(kappa_hat), scheduled against the EKF's beta
+        else:                                   # beta_ss(kappa_est), scheduled against the EKF's beta
             ss = self._ss
             slope = ss.b0 + ss.b1 * q           # B(v) = dbeta_ss/dkappa
-            beta_ref = slope * k_ff + ss.bf * bank
+            beta_ref = slope * (self.kappa_est if self._ff_estimate else kappa) + ss.bf * bank
             if slip == 3:
                 w = _blend(self._c12 * slope / v, *self._schedule)
                 beta_ref = w * beta_ref + (1.0 - w) * beta

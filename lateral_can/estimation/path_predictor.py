@@ -44,8 +44,10 @@ E), and T0 = `yaw_bias_prior` is a prior of no offset that fades as the frames c
 from 0 (73 % of the frames' mean at E = T0, 94 % at 2 T0, all of it from 5 T0) instead of jumping
 on the first, noisy frames.  Only frames that follow one another, at v >= `yaw_bias_min_speed`,
 missing by at most `yaw_bias_gate` (a glitch or a jump of the lane is not an offset);
-|b_hat| <= `yaw_bias_max` (0, the default: not learnt; vehicle.md says why).  The prediction, and
-the chain's every block, use the yaw rate minus b_hat; b_hat is learned state.
+|b_hat| <= `yaw_bias_max` (0: not learnt).  The offset learns from every frame (``observe``, each
+tick whether the chain steers or not: a replay of the estimates sees what the live run saw), the
+prediction runs only while the chain steers the path (``step``); the prediction, and the chain's
+every block, use the yaw rate minus b_hat; b_hat is learned state.
 """
 
 from __future__ import annotations
@@ -68,8 +70,8 @@ class PathPredictorParams(FrozenParams):
     yaw_bias_prior: float = 1.0     # s, the fading prior of no offset (b_hat 73 % of the frames' mean at 1 s in)
     yaw_bias_gate: float = 3e-3     # rad, a frame missing the raw prediction by more teaches nothing (4 sigma of
                                     #   two frames' heading noise, hil/sensors.py)
-    yaw_bias_max: float = 0.0       # rad/s, |b_hat| bound; 0: not learnt (the default: docs/derivations/vehicle.md;
-                                    #   0.035, 2 deg/s, for a MEMS gyro's offset)
+    yaw_bias_max: float = 0.035     # rad/s, |b_hat| bound (2 deg/s, a MEMS gyro's offset); 0: not learnt
+                                    #   (docs/derivations/vehicle.md)
     yaw_bias_min_speed: float = 5.0     # m/s
 
     def __post_init__(self) -> None:
@@ -98,7 +100,7 @@ class PathEstimate(NamedTuple):
 class PathPredictor:
     def __init__(self, params: PathPredictorParams = PathPredictorParams()) -> None:
         self.params = params
-        self._learning = params.yaw_bias_max > 0.0     # off: no raw prediction carried, b_hat stays 0
+        self._learning = params.yaw_bias_max > 0.0     # off: observe() returns at once, b_hat stays 0
         self.reset()
 
     def reset(self) -> None:
@@ -106,11 +108,33 @@ class PathPredictor:
         self.e_psi = 0.0
         self.kappa_rate = 0.0
         self.yaw_bias = 0.0                   # rad/s, the gyro's offset b_hat
-        self._raw_psi = 0.0                   # e_psi carried with the raw yaw rate
+        self._raw_psi = 0.0                   # e_psi carried with the raw yaw rate since the last frame
         self._missed = self._spanned = 0.0    # rad, s: the offset's sums
+        self._seen = (float("inf"), 0.0)      # the offset's last frame: its age now, its kappa
         self._age = float("inf")
         self._frame = (float("nan"), 0.0)     # the last frame's (kappa, kappa')
         self._drift = 0.0                     # 1/m, what the curvature's changes missed of the followed rates, summed
+
+    def observe(self, dt: float, e_y: float, e_psi: float, kappa: float, age: float,
+                v: float, yaw_rate: float, beta: float = 0.0) -> None:
+        """Learn the gyro's offset from this tick's frame (the arguments as for ``step``), every tick."""
+        if not self._learning:
+            return
+        last_age, last_kappa = self._seen
+        curve, slip = 1.0 + kappa * e_y, e_psi - beta     # the exact (5.4): off the path, a longer curve
+        along = v * math.cos(slip) / curve if curve > 0.5 and isfinite(slip) else math.nan
+        raw_turn = along * kappa - yaw_rate
+        if not (dt > 0.0 and 0.0 <= age <= self.params.max_age and isfinite(raw_turn + e_psi)):
+            self._seen = (float("inf"), 0.0)
+            return
+        if age < last_age + 0.5 * dt:   # a new frame (the old one would be dt older)
+            elapsed = last_age + dt - age
+            held = along * (kappa - last_kappa) * elapsed * 0.5     # what holding the last kappa missed
+            self._learn_bias(elapsed, e_psi + raw_turn * age - (self._raw_psi + raw_turn * dt) - held, v)
+            self._raw_psi = e_psi + raw_turn * age
+        else:
+            self._raw_psi += raw_turn * dt
+        self._seen = (age, kappa)
 
     def step(self, dt: float, e_y: float, e_psi: float, kappa: float, age: float,
              v: float, yaw_rate: float, beta: float = 0.0, kappa_rate: float = 0.0) -> PathEstimate:
@@ -121,26 +145,14 @@ class PathPredictor:
             self._age = float("inf")
             self.kappa_rate = 0.0
             return new_tuple(PathEstimate, (e_y, e_psi, False, 0.0))
-        learning, along, raw_turn = self._learning, 0.0, 0.0
-        if learning:
-            curve, slip = 1.0 + kappa * self.e_y, self.e_psi - beta    # the exact (5.4) for the offset: off the
-            along = v * math.cos(slip) / curve if curve > 0.5 and isfinite(slip) else math.nan   # path, longer
-            raw_turn = along * kappa - yaw_rate
         if age < self._age + 0.5 * dt:  # a new frame (the old one would be dt older): start from it
-            elapsed = self._age + dt - age
-            if learning:
-                held = along * (kappa - self._frame[0]) * elapsed * 0.5     # what holding the last kappa missed
-                self._learn_bias(elapsed, e_psi + raw_turn * age - (self._raw_psi + raw_turn * dt) - held, v)
-                self._raw_psi = e_psi
-            self._check_rate(elapsed, kappa, kappa_rate)
+            self._check_rate(self._age + dt - age, kappa, kappa_rate)
             self.e_y, self.e_psi, span = e_y, e_psi, age
         else:
             span = dt
         self._age = age
         self.e_y += v * (self.e_psi - beta) * span
         self.e_psi += (v * kappa - yaw_rate + self.yaw_bias) * span
-        if learning:
-            self._raw_psi += raw_turn * span
         return new_tuple(PathEstimate, (self.e_y, self.e_psi, True, self.kappa_rate))
 
     def _learn_bias(self, elapsed: float, miss: float, v: float) -> None:
