@@ -1,6 +1,8 @@
 """One 100 Hz tick of the observer and controller chain (pure; the shell owns time and I/O).
 
-    inputs --> EKF (beta, yaw rate, v, bank)                     2.2.1
+    inputs --> the gyro's offset, learnt from the camera's heading and taken off the yaw rate
+               ahead of every block  [every mode]  (estimation/path_predictor.py)
+           --> EKF (beta, yaw rate, v, bank)                     2.2.1
            --> [stiffness] the cornering-stiffness factor, learnt in steady cornering;
                it retunes the EKF's and the ABS TTC's model  (with the ABS: docs/derivations/stiffness.md)
            --> SMO (pinion angle, rate, lumped load torque)      4.2.1
