@@ -132,10 +132,10 @@ def test_bank_error_within_1_deg_on_13_19_and_38():
 def test_abs_curvature_estimate_within_5_percent_in_4_s():
     """Target: the ABS curvature estimate within 5 % in <= 4 s.  Measured on the seed's ramp to
     0.003 1/m at 20 m/s: the reported estimate (kappa_hat's learned part low-passed over 2 s, the
-    path's rate passed through; ttc.md section 16) is in the band from the ramp's end on, from
-    4 s on 2.4 % mean, 3.3 % max (seeds 0-5: max 2.5-4.6 %).  kappa_hat itself, the adaptive
+    path's rate passed through; ttc.md sections 16, 17) is in the band from the ramp's end on, from
+    4 s on 3.0 % mean, 3.8 % max (seeds 0-5: max 2.6-4.4 %).  kappa_hat itself, the adaptive
     law's parameter (``estimate_time = 0``), carries the cascade's jitter: in the band for good
-    only 13.1 s after the ramp, 10.6 % max."""
+    only 13.1 s after the ramp, 11.1 % max."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
     assert seg["converged_s"] <= 4.0 and seg["err_after_4s_max_pct"] <= 4.0
     (raw,) = ev.curvature_segments("ttc-ramp-0.003", ttc_params=ABSParams(estimate_time=0.0))
@@ -145,8 +145,8 @@ def test_abs_curvature_estimate_within_5_percent_in_4_s():
 def test_abs_curvature_estimate_meets_the_target_where_the_curve_changes():
     """bank-13-19's two curves (0.0066 and 0.0087 1/m, reached through ramps and held with the bank
     changing): with kappa_hat following the path's rate (ttc.md section 15) kappa_hat itself is
-    within 5 % for good 0.48 and 0.34 s after each begins, 1.1 / 0.9 % mean error from 4 s on, and
-    the reported estimate (section 16) from the start, 0.14 / 0.89 % (measured); with the seed's
+    within 5 % for good 0.49 and 0 s after each begins, 1.0 / 0.9 % mean error from 4 s on, and
+    the reported estimate (section 16) from the start, 0.15 / 0.87 % (measured); with the seed's
     constant-curvature law kappa_hat needs 10.4 and 11.4 s (4.7 / 7.1 %), the reported estimate,
     which then has no rate to pass through, 9.9 s and more than the 8 s stretch."""
     segs = ev.curvature_segments("bank-13-19")

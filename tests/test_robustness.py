@@ -95,8 +95,8 @@ def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
 def test_a_gyro_offset_learnt_from_the_camera_keeps_the_bank_estimate():
     """`bias-yaw` (the gyro 0.5 deg/s high) on bank-13-19: with the offset not learnt
     (`path.yaw_bias_max = 0`) the EKF takes it for a bank, 1.15 deg off at most (the issue's target:
-    1 deg); learnt from the camera's heading (the default, docs/derivations/vehicle.md) 0.39 deg, and
-    the learnt offset within 5 % of the emulator's 0.0005 + 0.0087 rad/s (measured: 0.00923)."""
+    1 deg); learnt from the camera's heading (the default, docs/derivations/vehicle.md) 0.38 deg, and
+    the learnt offset within 5 % of the emulator's 0.0005 + 0.0087 rad/s (measured: 0.00924)."""
     spec = scenarios.load("bank-13-19")
 
     def run(sets):
@@ -112,8 +112,8 @@ def test_a_gyro_offset_learnt_from_the_camera_keeps_the_bank_estimate():
 
 def test_a_saved_gyro_offset_removes_the_bias_from_the_next_drive():
     """ttc-ramp-0.003 at 20 m/s, `bias-yaw`, the second of two drives (the service restarted with its
-    state file): lateral RMS 5.8 mm against the nominal's 3.5 without the offset learnt, 3.45 against
-    3.35 mm with it (measured)."""
+    state file): lateral RMS 5.8 mm against the nominal's 3.4 without the offset learnt, 3.33 against
+    3.26 mm with it (measured)."""
     def second(perturbation, sets):
         (case,) = build_cases(["ttc-ramp-0.003"], ["abs"], ["vg_smc"], [20.0], [perturbation], overrides=sets, drives=2)
         return run_case(case)["lat_err_rms_m"]
