@@ -244,7 +244,7 @@ class Chain:
             self._follow_stiffness()
         obs = self.smo.step(dt, steer_angle, torque_applied)
         bank_angle = ekf[4] if ekf[5] else 0.0
-        beta, bank = (ekf[0], ekf[3] * self._inv_m) if ekf[5] else (0.0, 0.0)
+        beta = ekf[0] if ekf[5] else 0.0
         self.path.observe(dt, e_y, e_psi, kappa, path_age, speed, raw_yaw_rate, beta)   # engaged or not
         self.limiter.observe(dt, steer_angle, lat_accel, speed, bank_angle)
         entered = mode != self._mode
@@ -258,6 +258,7 @@ class Chain:
             return new_tuple(ChainOutput, (0.0, True, mode, NAN, NAN, ekf[0], ekf[4], NAN, obs[2], ekf, obs, None, None,
                                            0, NAN))
         if mode == _CASCADE:
+            bank = ekf[3] * self._inv_m if ekf[5] else 0.0
             path = self.path.step(dt, e_y, e_psi, kappa, path_age, speed, raw_yaw_rate, beta, kappa_rate)
             if entered:                        # the merge path from the car to the path starts here
                 m = self.merge.start(path[0], path[1], kappa - yaw_rate / speed if speed > 0.0 else 0.0, speed)
