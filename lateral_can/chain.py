@@ -3,8 +3,8 @@
     inputs --> the gyro's offset, learnt from the camera's heading and taken off the yaw rate
                ahead of every block  [every mode]  (estimation/path_predictor.py)
            --> EKF (beta, yaw rate, v, bank)                     2.2.1
-           --> [stiffness] the cornering-stiffness factor, learnt in steady cornering;
-               it retunes the EKF's and the ABS TTC's model  (with the ABS: docs/derivations/stiffness.md)
+           --> [stiffness] the model's C/m and C/Iz factors, learnt in cornering and in the yaw
+               transient; they retune the EKF's and the ABS TTC's model  (with the ABS: docs/derivations/stiffness.md)
            --> SMO (pinion angle, rate, lumped load torque)      4.2.1
            --> path predictor (camera frames -> 100 Hz)  [cascade]
            --> TTC (path errors -> road-wheel angle)  [cascade]  5
@@ -177,11 +177,11 @@ class Chain:
         self._cut = False          # the lateral limiter cut the last tick's command: the TTC does not adapt
         self._saturated = False    # ... by its acceleration bound: the TTC's integrator holds too
         self.merge = MergePath(params.merge)
-        # the stiffness factor retunes the EKF and the TTC, so only with a TTC that retunes (the ABS);
+        # the stiffness factors retune the EKF and the TTC, so only with a TTC that retunes (the ABS);
         # None: off, or a TTC on its fixed model (the EKF retuned under it cost the BS and the LQR)
         self.stiffness = (StiffnessEstimator(params.stiffness, params.vehicle)
                           if params.stiffness.enabled and hasattr(self.ttc, "retune") else None)
-        self._factor = 1.0
+        self._factors = (1.0, 1.0)     # the stiffness block's (factor, yaw_factor) the EKF and the TTC are on
 
     def blocks(self) -> dict[str, Any]:
         """The chain's blocks by attribute name."""
@@ -194,7 +194,7 @@ class Chain:
         return blocks
 
     def load_block_state(self, name: str, state: Mapping[str, float]) -> None:
-        """Load block `name`'s learned state; a stiffness factor retunes the EKF and the TTC at once,
+        """Load block `name`'s learned state; stiffness factors retune the EKF and the TTC at once,
         so that the TTC's state, loaded after it (blocks() order), lands on the retuned model."""
         getattr(self, name).load_learned_state(state)
         if name == "stiffness":
@@ -202,10 +202,10 @@ class Chain:
 
     def replace_block(self, name: str, block: Any) -> None:
         """Swap in a rebuilt block (a reload's new gains): on the model the chain has now (the
-        stiffness factor's), starting from the old block's learned state."""
+        stiffness factors'), starting from the old block's learned state."""
         old = getattr(self, name)
-        if self._factor != 1.0 and hasattr(block, "retune"):
-            block.retune(scaled(self.params.vehicle, self._factor))
+        if self._factors != (1.0, 1.0) and hasattr(block, "retune"):
+            block.retune(scaled(self.params.vehicle, *self._factors))
         if hasattr(old, "learned_state") and hasattr(block, "load_learned_state"):
             block.load_learned_state(old.learned_state())
         setattr(self, name, block)
@@ -215,20 +215,22 @@ class Chain:
             block.reset()
         self.limiter.forget()
         self._mode = Mode.OFF
-        if self._factor != 1.0:
-            self._retune(1.0)
+        if self._factors != (1.0, 1.0):
+            self._retune((1.0, 1.0))
 
     def _follow_stiffness(self) -> None:
-        if self.stiffness is not None and self.stiffness.factor != self._factor:
-            self._retune(self.stiffness.factor)
+        if self.stiffness is not None:
+            factors = (self.stiffness.factor, self.stiffness.yaw_factor)
+            if factors != self._factors:
+                self._retune(factors)
 
-    def _retune(self, factor: float) -> None:
-        """The EKF and the TTC on the model with its cornering stiffnesses times factor (the chain
-        has a stiffness block only with a TTC that retunes)."""
-        vehicle = scaled(self.params.vehicle, factor)
+    def _retune(self, factors: tuple[float, float]) -> None:
+        """The EKF and the TTC on the model with C/m and C/Iz times the factors (stiffness.scaled; the
+        chain has a stiffness block only with a TTC that retunes)."""
+        vehicle = scaled(self.params.vehicle, *factors)
         self.ekf.retune(vehicle)
         self.ttc.retune(vehicle)
-        self._factor = factor
+        self._factors = factors
 
     def step(self, dt: float, inp: ChainInput, adapt: bool = True) -> ChainOutput:
         (yaw_rate, lat_accel, speed, steer_angle, torque_applied, e_y, e_psi, kappa, kappa_rate,

@@ -18,7 +18,7 @@ the timed work), ``stopping`` when the loop ends and ``finish`` after the last f
   refused with a log line (it needs a restart).  Gains are applied between ticks while the
   controller is not engaged (no torque is being commanded, so nothing jumps); while it is
   engaged they wait for the disengagement.  The new blocks start from the learned state of
-  the old ones, on the model the chain has (Chain.replace_block: the stiffness factor's).
+  the old ones, on the model the chain has (Chain.replace_block: the stiffness factors').
 - Learned state (lateral_can.persistence): loaded at start, saved every ``save_every`` s
   (snapshot in the loop, write in a worker thread) and at the end.
 """

@@ -2,8 +2,8 @@
 
 Which state: every block of the chain with ``learned_state()`` / ``load_learned_state()``
 (the adaptive backstepping TTC's a22 and 1/b2, the adaptive backstepping SAC's b/J and J, the
-cornering-stiffness factor when that option is on).  The TTC's values are on the model the
-factor retuned, so the factor loads first and retunes the chain before the TTC loads.
+gyro's offset, the cornering-stiffness factors when that option is on).  The TTC's values are on
+the model the factors retuned, so the factors load first and retune the chain before the TTC loads.
 Situational estimates (the road's curvature, the present load torque) and the estimators'
 filter states are not learned state: they start from nominal on every start.
 
@@ -155,7 +155,7 @@ def import_chain(chain, state: Mapping[str, Any]) -> tuple[dict[str, dict[str, f
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values.values()):
             raise StateFileError(f"{name}: values must be finite numbers for exactly {', '.join(sorted(keys))}")
         plan.append((name, block, {k: float(v) for k, v in values.items()}))
-    for name, block, values in plan:        # blocks() order: the stiffness factor before the TTC
+    for name, block, values in plan:        # blocks() order: the stiffness factors before the TTC
         chain.load_block_state(name, values)
     loaded = {name: dict(block.learned_state()) for name, block, _ in plan}
     return loaded, notes

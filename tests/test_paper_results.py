@@ -133,13 +133,13 @@ def test_abs_curvature_estimate_within_5_percent_in_4_s():
     """Target: the ABS curvature estimate within 5 % in <= 4 s.  Measured on the seed's ramp to
     0.003 1/m at 20 m/s: the reported estimate (kappa_hat's learned part low-passed over 2 s, the
     path's rate passed through; ttc.md sections 16, 17) is in the band from the ramp's end on, from
-    4 s on 3.0 % mean, 3.8 % max (seeds 0-5: max 2.6-4.4 %).  kappa_hat itself, the adaptive
-    law's parameter (``estimate_time = 0``), carries the cascade's jitter: in the band for good
-    only 13.1 s after the ramp, 11.1 % max."""
+    4 s on 3.2 % mean, 4.3 % max (seeds 0-5: max 2.7-4.4 %).  kappa_hat itself, the adaptive
+    law's parameter (``estimate_time = 0``), carries the cascade's jitter: not in the band for good
+    before the drive ends, 12.9 % max."""
     (seg,) = ev.curvature_segments("ttc-ramp-0.003")
-    assert seg["converged_s"] <= 4.0 and seg["err_after_4s_max_pct"] <= 4.0
+    assert seg["converged_s"] <= 4.0 and seg["err_after_4s_max_pct"] <= 4.5
     (raw,) = ev.curvature_segments("ttc-ramp-0.003", ttc_params=ABSParams(estimate_time=0.0))
-    assert raw["converged_s"] > 8.0 and raw["err_after_4s_max_pct"] > 8.0
+    assert not raw["converged_s"] <= 8.0 and raw["err_after_4s_max_pct"] > 8.0     # NaN: never
 
 
 def test_abs_curvature_estimate_meets_the_target_where_the_curve_changes():

@@ -74,7 +74,7 @@ def test_chain_state_round_trips_through_the_file_format_bit_for_bit():
     state = export_chain(learned_chain(), "2026-12-01T00:00:00+00:00")
     fresh = Chain(ChainParams(ttc="abs", sac="abs"))
     loaded, notes = import_chain(fresh, decode(encode(state)))
-    assert loaded == {"stiffness": {"factor": 1.0}, "ttc": {"vartheta_hat": -150.25, "p_hat": 0.0221},
+    assert loaded == {"stiffness": {"factor": 1.0, "yaw_factor": 1.0}, "ttc": {"vartheta_hat": -150.25, "p_hat": 0.0221},
                       "sac": {"phi1_hat": 60.5, "p2_hat": 0.061}, "path": {"yaw_bias": 0.0}}
     assert notes == []
     assert fresh.sac.phi2_hat == 0.0
@@ -127,11 +127,11 @@ def test_a_block_of_another_type_is_skipped_and_the_others_load():
     assert notes == []
     chain = Chain(ChainParams(ttc="abs", sac="vg_smc"))
     loaded, notes = import_chain(chain, state)
-    assert loaded == {"stiffness": {"factor": 1.0}, "ttc": {"vartheta_hat": -150.25, "p_hat": 0.0221},
+    assert loaded == {"stiffness": {"factor": 1.0, "yaw_factor": 1.0}, "ttc": {"vartheta_hat": -150.25, "p_hat": 0.0221},
                       "path": {"yaw_bias": 0.0}} and notes == []
     state["blocks"]["ttc"]["type"] = "SomethingElse"
     loaded, notes = import_chain(chain, state)
-    assert loaded == {"stiffness": {"factor": 1.0}, "path": {"yaw_bias": 0.0}}
+    assert loaded == {"stiffness": {"factor": 1.0, "yaw_factor": 1.0}, "path": {"yaw_bias": 0.0}}
     assert notes == ["ttc: saved for 'SomethingElse', now ABSTracker: skipped"]
 
 
