@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lateral_can.chain import Chain, ChainInput, ChainParams, Mode
 from lateral_can.compare import build_cases, run_case
@@ -157,6 +159,25 @@ def test_yaw_acceleration_gate_keeps_transients_out():
             est.step(DT, r, 20.0 * r, 0.05 * r, 20.0)
         counts.append(est.samples / 3000)
     assert counts[0] < 0.05 and counts[1] > 0.7
+
+
+value = st.one_of(st.floats(-1e3, 1e3, allow_nan=False), st.sampled_from([math.nan, math.inf, -math.inf, 0.0, 1e308]))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.1, 10.0), st.floats(0.1, 10.0),
+       st.lists(st.tuples(st.sampled_from([DT, 0.0, -DT, 1e-9, math.nan]), value, value, value, value), max_size=200))
+def test_any_input_leaves_both_factors_finite_and_within_their_bounds(x, y, rows):
+    """A slalom of a car whose C/m and C/Iz are anything from 0.1 to 10 times the model's (the fits'
+    targets far outside [factor_min, factor_max]), then any inputs (bad dt, NaN, inf, huge or tiny
+    values): step never raises and both factors stay finite within the bounds."""
+    params = StiffnessParams(min_samples=20)
+    est = StiffnessEstimator(params, MODEL)
+    samples = [(DT, *sample) for sample in slalom(scaled(MODEL, x, y), seconds=20.0)]
+    for row in samples + rows:
+        f = est.step(*row)
+        for g in (f, est.factor, est.yaw_factor):
+            assert math.isfinite(g) and params.factor_min <= g <= params.factor_max
 
 
 def test_the_applied_factor_follows_in_steps_with_its_time_constant():
