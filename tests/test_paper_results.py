@@ -190,7 +190,7 @@ def test_curvature_tracking_converges_and_the_yaw_rate_jitters_above_v_kappa():
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_targets_met_on_other_noise_seeds(seed):
     """The met targets on three more seeds.  Measured worst: steady error 0.185 deg, overshoot
-    1.07 % (worst step), load estimate 3.86 %, bank 0.57 deg (any stretch)."""
+    1.07 % (worst step), load estimate 3.86 %, bank 0.63 deg (any stretch; bank-lanes, seed 3)."""
     m = ev.square_wave("sac-square-18", seed)
     assert m["rise_worst_s"] <= 0.2 and m["overshoot_worst_pct"] <= 10.0 and m["steady_err_deg"] <= 0.2
     assert ev.disturbance_tracking("sac-sine-40", seed)["rms_err_pct_of_peak"] <= 10.0
