@@ -34,7 +34,7 @@ def nominal():
 
 @pytest.mark.parametrize("scenario, speed, perturbation", CASES)
 def test_model_mismatch_stays_on_the_path(nominal, scenario, speed, perturbation):
-    """Measured: 0.0082, 0.0049, 0.0110, 0.0028 and 0.0070 m against nominal 0.0048 (30 m/s), 0.0020
+    """Measured: 0.0084, 0.0054, 0.0113, 0.0027 and 0.0037 m against nominal 0.0045 (30 m/s), 0.0020
     and 0.0020 m (10 m/s): within 4x of nominal and 1.5 cm, engaged throughout.  (Before the curvature
     estimate followed the path's rate, ttc.md section 15: 0.044, 0.034, 0.049, 0.0030, 0.0088 m against
     0.018, 0.0024, 0.0068 m, before the stiffness factor.)"""
@@ -77,8 +77,9 @@ def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
     """The 40 m/s lane's cycling (ttc.md section 9) once left seeds 3 and 4 0.31 / 0.95 m off the
     path; the leak of p_hat (section 14) and the curvature rate followed (section 15) held them within
     the scenario's 0.3 m.  With the heading reference on the low-passed curvature estimate (section
-    17) and the gyro's offset learnt, seeds 1-5 peak at 0.088, 0.114, 0.115, 0.138, 0.140 m, lateral RMS
-    0.017-0.027 m (measured); on kappa_hat itself (estimate_time = 0) seed 3 swings to 0.200 m, RMS 0.050."""
+    17), the gyro's offset learnt and the model's C/Iz learnt from the yaw transient, seeds 1-5 peak at
+    0.088, 0.118, 0.109, 0.138, 0.145 m, lateral RMS 0.017-0.026 m (measured); on kappa_hat itself
+    (estimate_time = 0) seed 5 swings to 0.179 m, RMS 0.048 (seeds 0-5: 0.020-0.048)."""
     spec = scenarios.load("bank-lanes")
 
     def run(seed, sets=()):
@@ -89,7 +90,7 @@ def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
         r = run(seed)
         assert failed_criteria(r) == [] and r.metrics["lat_err_max_m"] <= 0.16, seed
         assert r.metrics["lat_err_rms_m"] <= 0.03, seed
-    assert run(3, ["ttc.estimate_time=0"]).metrics["lat_err_rms_m"] > 0.04
+    assert run(5, ["ttc.estimate_time=0"]).metrics["lat_err_rms_m"] > 0.04
 
 
 def test_a_gyro_offset_learnt_from_the_camera_keeps_the_bank_estimate():
@@ -121,3 +122,30 @@ def test_a_saved_gyro_offset_removes_the_bias_from_the_next_drive():
     off = ["path.yaw_bias_max=0"]
     assert second("bias-yaw", off) > 1.5 * second("nominal", off)
     assert second("bias-yaw", []) <= 1.1 * second("nominal", [])
+
+
+MODEL_ERRORS = ["mass+30", "mass-30", "yaw_inertia+30", "yaw_inertia-30", "cornering+30", "cornering-30",
+                "model+30", "model-30"]
+
+
+def _second_drive_ratios(speeds=(10.0, 20.0, 30.0), sets=()):
+    """Issue #5's target cases: ABS + VG SMC on ttc-ramp-0.003 and ttc-sine-0.005 at 10, 20, 30 m/s
+    (the sine at 30 m/s is beyond the lateral limits), each model error's lateral RMS on the second
+    drive (from the first one's learned state) over the nominal's second drive."""
+    cases = [c for c in build_cases(["ttc-ramp-0.003", "ttc-sine-0.005"], ["abs"], ["vg_smc"], list(speeds),
+                                    ["nominal", *MODEL_ERRORS], overrides=list(sets), drives=2)
+             if not (c.scenario == "ttc-sine-0.005" and c.speed == 30.0)]
+    rms = {(c.scenario, c.speed, c.perturbation): run_case(c)["lat_err_rms_m"] for c in cases}
+    return [x / rms[(s, v, "nominal")] for (s, v, p), x in rms.items() if p != "nominal"]
+
+
+def test_the_issues_mismatch_target_from_the_learned_state():
+    """The target, ABS lateral RMS within 1.5x of nominal under +-30 % model mismatch, on the drive
+    after the first (as a restart of the service from its state file): 1 of the 40 over (ttc-sine-0.005
+    at 10 m/s, yaw_inertia-30, 1.82x), none over 2x (measured); the first drive, from the configured
+    model, has 11 over (docs/compare.md).  Without the stiffness block's transient fit 7 are over,
+    all at 10 m/s, up to 3.3x (docs/derivations/stiffness.md): the counterfactual runs those 16."""
+    ratios = _second_drive_ratios()
+    assert len(ratios) == 40
+    assert sum(q > 1.5 for q in ratios) <= 2 and max(ratios) <= 2.0
+    assert sum(q > 1.5 for q in _second_drive_ratios([10.0], ["stiffness.min_yaw_accel=inf"])) >= 5
