@@ -78,7 +78,7 @@ def test_the_yaw_term_makes_the_regression_hold_through_the_transient():
     est = StiffnessEstimator(StiffnessParams(), MODEL)
     for sample in samples:
         est.step(DT, *sample)
-    k_us, k_r = car.understeer_gradient(), car.yaw_inertia * (1.0 / car.cf + 1.0 / car.cr) / car.wheelbase
+    k_us, k_r = car.understeer_gradient(), car.yaw_term()
     assert est.understeer == pytest.approx(k_us, rel=0.005)
     assert est.yaw_term == pytest.approx(k_r, rel=0.01)
     assert est.factor == pytest.approx(0.7, rel=0.01)
@@ -102,7 +102,7 @@ def test_a_slalom_too_gentle_for_the_cornering_fit_teaches_both_factors_the_tran
     est = StiffnessEstimator(StiffnessParams(), MODEL)
     for sample in slalom(car):
         est.step(DT, *sample)
-    k_r = car.yaw_inertia * (1.0 / car.cf + 1.0 / car.cr) / car.wheelbase
+    k_r = car.yaw_term()
     assert est.samples == 0 and est.transient_samples > 3000
     assert est.inertia_term == pytest.approx(k_r, rel=0.02)
     assert est.yaw_factor == pytest.approx(y, rel=0.02) and est.factor == est.yaw_factor

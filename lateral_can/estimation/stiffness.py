@@ -141,7 +141,7 @@ class StiffnessEstimator:
     def __init__(self, params: StiffnessParams = StiffnessParams(), vehicle: VehicleParams = VehicleParams()) -> None:
         self.params = params
         self._k_model = SteadyStateGains(vehicle).d1
-        self._kr_model = vehicle.yaw_inertia / vehicle.wheelbase * (1.0 / vehicle.cf + 1.0 / vehicle.cr)
+        self._kr_model = vehicle.yaw_term()
         self._wheelbase = vehicle.wheelbase
         if not self._k_model > 0.0:
             raise ValueError("stiffness: the vehicle model must understeer (K_us > 0)")

@@ -94,6 +94,10 @@ class VehicleParams(FrozenParams):
         """K_us in rad/(m/s^2): delta_ss = L*kappa + K_us*v^2*kappa (the tyres')."""
         return self.mass / self.wheelbase * (self.lr / self.cf - self.lf / self.cr)
 
+    def yaw_term(self) -> float:
+        """K_r in s: delta = L*r/v + K_us*a_y + K_r*r' in the transient (estimation/stiffness.py)."""
+        return self.yaw_inertia / self.wheelbase * (1.0 / self.cf + 1.0 / self.cr)
+
     def steer_gradient(self) -> float:
         """K_us + K_c: the understeer the steering-wheel angle shows, theta_ss/i_s = L*kappa + (K_us + K_c)*a_y."""
         return self.understeer_gradient() + self.steer_compliance
