@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 from hil.plant import Emulator
 from lateral_can.chain import Chain, Mode
 from lateral_can.control.feedforward import SteadyStateGains
-from lateral_can.estimation.stiffness import StiffnessParams
 from lateral_can.inputs import InputReader
 from lateral_can.models.vehicle import G, VehicleParams, bank_angle
 from lateral_can.safety.flags import Limit
@@ -401,17 +400,17 @@ def test_nominal_feedforward_of_every_cascade_scenario_is_never_cut(name):
 UNLIMITED = LateralLimits(max_lat_accel=math.inf, max_lat_jerk=math.inf, max_angle=1e6, max_angle_rate=1e6)
 
 
-def closed_loop(name, limiter_at=None, **chain_params):
+def closed_loop(name, limiter_at=None, seed=0, **chain_params):
     """lateral_can.sim.run's loop (emulator + chain, no bus), recording the TTC's raw command.
 
     limiter_at: None, "before" (on the TTC's angle, before the reference filter) or "after" (on the
     shaped reference) puts a LateralLimiter into the chain, to see what it does in the loop.
-    chain_params: ChainParams fields replaced."""
+    seed: the emulator's noise seed.  chain_params: ChainParams fields replaced."""
     spec = load(name)
     sc, cfg = Scenario.from_spec(spec), SimConfig()
     # the chain's own limiter off: these runs measure the commands the limits would see
     chain = Chain(replace(cfg.chain, lateral_limits=UNLIMITED, **chain_params))
-    emu = Emulator(spec, cfg.emulator, seed=0)
+    emu = Emulator(spec, cfg.emulator, seed=seed)
     store = role_store(cfg.signal_map)
     reader = InputReader(store)
     speed = [0.0]
@@ -518,12 +517,12 @@ def test_raw_ttc_command_is_cut_by_the_per_tick_jerk_limit(cascade_runs):
 
 @pytest.mark.slow
 def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_reference_it_does_not(request):
-    """bank-13-19: the limiter before the reference filter (inside the TTC's loop, which does not know its
-    command was cut) drives a growing oscillation, 14.3 m off the path; behind the filter it costs nothing
-    (0.023 against 0.024 m without the limiter; measured; 14.7 m and 0.067 / 0.065 m before the curvature estimate
-    followed the path's rate, ttc.md section 15).  Both with the stiffness block's transient fit off: it
-    reads the oscillation as too much loop gain and takes the model's C/Iz down until it stops (0.026 m
-    before the filter with it, measured), which would hide the limiter's place.
+    """bank-13-19 on noise seeds 0-31: the limiter before the reference filter (inside the TTC's loop,
+    which does not know its command was cut) drives a growing oscillation on some seeds, 14-35 m off
+    the path; behind the filter it costs nothing on any (the largest error 0.019-0.097 m, within the
+    scenario's criteria).  Measured: 6 of 32 diverge (seeds 2, 11, 14, 16, 28, 29), as many with the
+    stiffness block's transient fit off (other seeds); the rest end within 0.1 m either way.  Seed 0
+    alone, as this test once was, flipped on a change in the last bit of the ABS's arithmetic.
     The experiment swaps the chain's reference filter, a block the compiled Chain types, so with the
     compiled build it runs itself from the source (LATERAL_CAN_PURE=1) in a subprocess."""
     if not os.environ.get("LATERAL_CAN_PURE"):
@@ -532,11 +531,13 @@ def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_r
                               env={**os.environ, "LATERAL_CAN_PURE": "1"}, capture_output=True, text=True)
         assert done.returncode == 0, done.stdout[-3000:]
         return
-    cornering_only = StiffnessParams(min_yaw_accel=math.inf)
-    _, before = closed_loop("bank-13-19", "before", stiffness=cornering_only)
-    _, after = closed_loop("bank-13-19", "after", stiffness=cornering_only)
-    assert before.metrics["lat_err_max_m"] > 1.0
-    assert after.metrics["lat_err_max_m"] < 0.1 and failed_criteria(after) == []
+    diverged = 0
+    for seed in range(32):
+        _, before = closed_loop("bank-13-19", "before", seed)
+        _, after = closed_loop("bank-13-19", "after", seed)
+        diverged += before.metrics["lat_err_max_m"] > 1.0
+        assert after.metrics["lat_err_max_m"] < 0.1 and failed_criteria(after) == [], seed
+    assert diverged >= 2
 
 
 # the analytic angle-mode requests at the scenario's speed on a flat road: (cap, ticks until the
