@@ -19,7 +19,7 @@ from lateral_can.models.vehicle import G, VehicleParams, bank_angle
 from lateral_can.safety.flags import Limit
 from lateral_can.safety.lateral_limits import LateralLimiter, LateralLimits, LimitedAngle
 from lateral_can.scenarios import Scenario, load, names
-from lateral_can.sim import Recorder, SimConfig, failed_criteria, role_store, run
+from lateral_can.sim import Recorder, SimConfig, role_store, run
 from timing import cost_in_loops
 
 DEG = math.pi / 180.0
@@ -519,10 +519,11 @@ def test_raw_ttc_command_is_cut_by_the_per_tick_jerk_limit(cascade_runs):
 def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_reference_it_does_not(request):
     """bank-13-19 on noise seeds 0-31: the limiter before the reference filter (inside the TTC's loop,
     which does not know its command was cut) drives a growing oscillation on some seeds, 14-35 m off
-    the path; behind the filter it costs nothing on any (the largest error 0.019-0.097 m, within the
-    scenario's criteria).  Measured: 6 of 32 diverge (seeds 2, 11, 14, 16, 28, 29), as many with the
-    stiffness block's transient fit off (other seeds); the rest end within 0.1 m either way.  Seed 0
-    alone, as this test once was, flipped on a change in the last bit of the ABS's arithmetic.
+    the path; behind the filter it costs nothing on any (the largest error 0.019-0.097 m, at most
+    3.6 mm over the same seed's without the limiter).  Measured: 6 of 32 diverge (seeds 2, 11, 14,
+    16, 28, 29), as many with the stiffness block's transient fit off (other seeds); the rest end
+    within 0.1 m either way.  Seed 0 alone, as this test once was, flipped on a change in the last
+    bit of the ABS's arithmetic (the 32 seeds then: 5 diverge, behind the filter the same).
     The experiment swaps the chain's reference filter, a block the compiled Chain types, so with the
     compiled build it runs itself from the source (LATERAL_CAN_PURE=1) in a subprocess."""
     if not os.environ.get("LATERAL_CAN_PURE"):
@@ -535,8 +536,9 @@ def test_jerk_limit_on_the_raw_ttc_command_destabilises_the_loop_on_the_shaped_r
     for seed in range(32):
         _, before = closed_loop("bank-13-19", "before", seed)
         _, after = closed_loop("bank-13-19", "after", seed)
+        _, without = closed_loop("bank-13-19", None, seed)
         diverged += before.metrics["lat_err_max_m"] > 1.0
-        assert after.metrics["lat_err_max_m"] < 0.1 and failed_criteria(after) == [], seed
+        assert after.metrics["lat_err_max_m"] <= without.metrics["lat_err_max_m"] + 0.01, seed
     assert diverged >= 2
 
 
