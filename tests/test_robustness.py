@@ -77,20 +77,25 @@ def test_bank_lanes_meets_its_criteria_on_other_noise_seeds():
     """The 40 m/s lane's cycling (ttc.md section 9) once left seeds 3 and 4 0.31 / 0.95 m off the
     path; the leak of p_hat (section 14) and the curvature rate followed (section 15) held them within
     the scenario's 0.3 m.  With the heading reference on the low-passed curvature estimate (section
-    17), the gyro's offset learnt and the model's C/Iz learnt from the yaw transient, seeds 1-5 peak at
-    0.088, 0.118, 0.109, 0.138, 0.145 m, lateral RMS 0.017-0.026 m (measured); on kappa_hat itself
-    (estimate_time = 0) seed 5 swings to 0.179 m, RMS 0.048 (seeds 0-5: 0.020-0.048)."""
+    17), the gyro's offset learnt and the model's C/Iz learnt from the yaw transient, seeds 0-5 peak at
+    0.123, 0.088, 0.118, 0.109, 0.138, 0.145 m, lateral RMS 0.017-0.026 m (measured); on kappa_hat
+    itself (estimate_time = 0) RMS 0.020-0.048 m, four of the six over 0.04, their sum 1.81x the
+    default's (seed 5 alone, as this test once had it, went under 0.04 with the stiffness block's
+    counting loosened: min_samples 50, max_std 0.1)."""
     spec = scenarios.load("bank-lanes")
 
     def run(seed, sets=()):
         c = scenarios.service_config(spec, None, list(sets), {})
         return sim.run(spec, sim.SimConfig(chain=c.chain, safety=c.safety, seed=seed))
 
-    for seed in range(1, 6):
+    default, on_kappa_hat = [], []
+    for seed in range(6):
         r = run(seed)
         assert failed_criteria(r) == [] and r.metrics["lat_err_max_m"] <= 0.16, seed
         assert r.metrics["lat_err_rms_m"] <= 0.03, seed
-    assert run(5, ["ttc.estimate_time=0"]).metrics["lat_err_rms_m"] > 0.04
+        default.append(r.metrics["lat_err_rms_m"])
+        on_kappa_hat.append(run(seed, ["ttc.estimate_time=0"]).metrics["lat_err_rms_m"])
+    assert max(on_kappa_hat) > 0.04 and sum(on_kappa_hat) >= 1.4 * sum(default)
 
 
 def test_a_gyro_offset_learnt_from_the_camera_keeps_the_bank_estimate():
