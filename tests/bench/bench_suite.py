@@ -1,7 +1,7 @@
 """The performance benchmark suite: every figure of issue #5 on the machine it runs on, as JSON,
 checked against the recorded figures (not part of the default test run, nor of CI).
 
-    .venv/bin/python tests/bench/bench_suite.py [--seconds S] [--out FILE] [--record] [--no-check]
+    .venv/bin/python tests/bench/bench_suite.py [--seconds S] [--out FILE] [--record] [--no-check] [--confirm N]
 
 Figures (medians; the scripts beside this one do the measuring):
 
@@ -21,11 +21,18 @@ and per figure its value, unit, which way is better and whether the regression c
 The check compares every checked figure with tests/bench/recorded.json and exits 1 when one is
 30 % worse (lower-is-better: > 1.3x the recorded; higher-is-better: < 0.7x).  The CPU-bound
 figures (step costs, sim and replay speed, tick work) are first scaled by the machine's speed
-at the time: a fixed pure-Python workload (a 100-iteration loop) timed before each part, its
-median against the recorded one, so a shared machine's load (which slowed everything 1.6x in
+at the time: a fixed pure-Python workload (a 100-iteration loop) timed before each part against
+the recorded one, so a shared machine's load (which slowed everything 1.6x in
 one run, can.LogReader included) does not read as a regression; lateness is not scaled.
 Maximum lateness, missed ticks and the loaded run are recorded but not checked: they measure
-the machine's other load as much as this code.  `--record` writes the run as the new recorded.json.
+the machine's other load as much as this code.  A figure found worse is measured again, its
+part run anew up to `--confirm` times (default 2) with the machine's speed taken again before
+each: another process's load only ever slows a run, so the figure is a regression only when
+every measurement is 30 % worse.  Tick work and lateness can stay worse on an unchanged build:
+they follow the machine's state where the reference loop does not (here tick work 1.6x its
+recorded value while the loop ran at 0.62x its recorded time, docs/performance.md), and
+tests/bench/ab_service.py then measures them beside the recorded commit (the JSON's "commit").
+`--record` writes the run as the new recorded.json.
 """
 
 from __future__ import annotations
@@ -36,10 +43,12 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
 import timeit
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -58,6 +67,19 @@ REGRESSION = 0.30
 SIM_SCENARIOS = ("ttc-ramp-0.003", "bank-lanes")
 
 
+def commit() -> str:
+    """The checkout's commit, "-dirty" when tracked files differ from it ("unknown" outside git)."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], check=True, capture_output=True,
+                             text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               check=True, capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + ("-dirty" if dirty else "")
+
+
 def machine() -> dict[str, object]:
     model = "unknown"
     try:
@@ -69,7 +91,7 @@ def machine() -> dict[str, object]:
         pass
     return {"cpu": model, "cores": os.cpu_count(), "python": f"{platform.python_implementation()} "
             f"{platform.python_version()}", "platform": platform.platform(),
-            "date": datetime.datetime.now().isoformat(timespec="seconds"),
+            "date": datetime.datetime.now().isoformat(timespec="seconds"), "commit": commit(),
             "load_average_before": list(os.getloadavg())}
 
 
@@ -152,11 +174,11 @@ def replay_figures(rounds: int = 3, seconds: float = 60.0) -> dict[str, dict]:
 
 
 def regressions(figures: dict[str, dict], recorded: dict[str, dict], tolerance: float = REGRESSION,
-                speed: float = 1.0) -> list[str]:
-    """The checked figures more than `tolerance` worse than their recorded value; `speed`: the
-    reference loop's time now over its recorded time (> 1: the machine is slower), by which the
-    CPU-bound figures are scaled back first."""
-    out = []
+                speed: float = 1.0) -> dict[str, str]:
+    """The checked figures more than `tolerance` worse than their recorded value, by name, with a
+    line saying so; `speed`: the reference loop's time now over its recorded time (> 1: the
+    machine is slower), by which the CPU-bound figures are scaled back first."""
+    out = {}
     for name, rec in recorded.items():
         new = figures.get(name)
         if new is None or not rec.get("checked", True):
@@ -166,8 +188,31 @@ def regressions(figures: dict[str, dict], recorded: dict[str, dict], tolerance: 
             value = value / speed if rec["better"] == "lower" else value * speed
         worse = value > old * (1.0 + tolerance) if rec["better"] == "lower" else value < old * (1.0 - tolerance)
         if worse:
-            out.append(f"{name}: {value:.4g} {new['unit']} (at the recorded machine speed) against {old:.4g} recorded")
+            out[name] = f"{name}: {value:.4g} {new['unit']} (at the recorded machine speed) against {old:.4g} recorded"
     return out
+
+
+def confirmed(bad: dict[str, str], owner: dict[str, str], parts: dict[str, Callable[[], dict[str, dict]]],
+              recorded: dict[str, dict], speed: Callable[[float], float], attempts: int,
+              loop: Callable[[], float] = reference_loop_us) -> dict[str, str]:
+    """The flagged figures (`regressions()`) still worse after their parts ran `attempts` times
+    more, the machine's speed (`speed` of the reference `loop`) taken again before each run; each
+    with the line of its last measurement."""
+    bad = dict(bad)
+    for attempt in range(1, attempts + 1):
+        for part in sorted({owner[name] for name in bad}):
+            names = [name for name in bad if owner[name] == part]
+            print(f"{part} again ({attempt} of {attempts}): {', '.join(names)}", file=sys.stderr, flush=True)
+            factor = speed(loop())
+            again = parts[part]()
+            still = regressions({name: again[name] for name in names if name in again}, recorded, speed=factor)
+            for name in names:
+                if name in still:
+                    bad[name] = still[name]
+                elif name in again:
+                    print(f"  cleared on measuring again: {name} {again[name]['value']:.4g} {again[name]['unit']}")
+                    del bad[name]
+    return bad
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -176,15 +221,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("bench-results.json"), help="this run's figures (JSON)")
     ap.add_argument("--record", action="store_true", help=f"also write this run as {RECORDED.name}")
     ap.add_argument("--no-check", action="store_true", help="do not compare with the recorded figures")
+    ap.add_argument("--confirm", type=int, default=2, help="re-measurements of a figure found worse (default 2)")
     args = ap.parse_args(argv)
     result = {"machine": machine(), "figures": {}}
-    loops = []
-    for part, fn in (("chain", chain_figures), ("sim", sim_figures), ("replay", replay_figures),
-                     ("service", lambda: service_figures(args.seconds))):
+    parts = {"chain": chain_figures, "sim": sim_figures, "replay": replay_figures,
+             "service": lambda: service_figures(args.seconds)}
+    owner, loops = {}, {}
+    for part, fn in parts.items():
         print(f"{part} ...", file=sys.stderr, flush=True)
-        loops.append(reference_loop_us())
-        result["figures"].update(fn())
-    result["figures"]["reference loop"] = _figure(statistics.median(loops), "us", "lower", False, cpu=False)
+        loops[part] = reference_loop_us()
+        figures = fn()
+        owner.update(dict.fromkeys(figures, part))
+        result["figures"].update(figures)
+    result["figures"]["reference loop"] = _figure(statistics.median(loops.values()), "us", "lower", False, cpu=False)
+    result["machine"]["reference_loop_us"] = loops
     result["machine"]["load_average_after"] = list(os.getloadavg())
     for name, f in result["figures"].items():
         print(f"{name:36s} {f['value']:12.4g} {f['unit']}{'' if f['checked'] else '  (not checked)'}")
@@ -196,13 +246,26 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     recorded = json.loads(RECORDED.read_text())
     reference = recorded["figures"].get("reference loop")
-    speed = result["figures"]["reference loop"]["value"] / reference["value"] if reference else 1.0
-    print(f"machine speed: the reference loop takes {speed:.2f}x its recorded time")
-    bad = regressions(result["figures"], recorded["figures"], speed=speed)
+
+    def speed(loop: float) -> float:
+        return loop / reference["value"] if reference else 1.0
+
+    print("machine speed: the reference loop takes "
+          + ", ".join(f"{speed(loop):.2f}x ({part})" for part, loop in loops.items()) + " its recorded time")
+    bad = {}
+    for part in parts:
+        bad.update(regressions({n: f for n, f in result["figures"].items() if owner.get(n) == part},
+                               recorded["figures"], speed=speed(loops[part])))
+    bad = confirmed(bad, owner, parts, recorded["figures"], speed, args.confirm)
     print(f"against {RECORDED.name} ({recorded['machine']['cpu']}, {recorded['machine']['date']}): "
-          + ("no regression" if not bad else f"{len(bad)} figure(s) {REGRESSION:.0%} worse"))
-    for line in bad:
+          + ("no regression" if not bad else f"{len(bad)} figure(s) {REGRESSION:.0%} worse"
+             + (f" on all {args.confirm + 1} measurements" if args.confirm else "")))
+    for line in bad.values():
         print(f"  REGRESSION {line}")
+    if any(owner[name] == "service" for name in bad):
+        base = recorded["machine"].get("commit", "unknown").removesuffix("-dirty")
+        print("  the service's figures follow the machine's state: measure them beside the recorded build, "
+              f"tests/bench/ab_service.py {base[:12] if base != 'unknown' else 'REV'}")
     return 1 if bad else 0
 
 
