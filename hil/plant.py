@@ -120,6 +120,7 @@ class Emulator:
         body step."""
         body, gear, ecu, h = self.body, self.gear, self.ecu, self._h
         lf, half, inv_m = self.params.car.vehicle.lf, 0.5 * self.params.car.track_width, self._inv_m
+        tilt = self.params.car.vehicle.lat_accel_gain * inv_m     # the body-fixed sensor rolls with the body
         driver, constant, angle, road = self._driver, self._road.driver_constant, self._angle, self._road
 
         def front() -> float:
@@ -128,7 +129,7 @@ class Emulator:
 
         return {
             "yaw_rate": lambda: body.yaw_rate,
-            "lat_accel": lambda: (self._f[0] + self._f[1]) * inv_m,
+            "lat_accel": lambda: (self._f[0] + self._f[1]) * tilt,
             "lon_accel": lambda: self._r[1],
             "speed": lambda: self._r[0],
             "wheel_speed_fl": lambda: max(0.0, front() - body.yaw_rate * half),

@@ -6,7 +6,8 @@ message's timing: its period and its phase within the period (ECUs are not align
 whole plant steps.  Physics of the readings (hil.plant's sources compute them):
 
 - lat_accel: an accelerometer reads the specific force, the tire forces over mass
-  (F_yf + F_yr)/m, not the bank force; on a bank at steady state v*psi' - g*sin(bank).
+  (F_yf + F_yr)/m, not the bank force; on a bank at steady state v*psi' - g*sin(bank).  On a
+  body that rolls (the car's vehicle.roll_gradient k) it reads that times 1 + g*k.
 - lon_accel: v' (no grade).
 - wheel speeds: the axle's speed along the car plus/minus psi'*track/2 (right side
   faster turning left); the front axle moves at sqrt(v^2 + (v*beta + lf*psi')^2).

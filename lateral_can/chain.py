@@ -171,6 +171,7 @@ class Chain:
             dataclasses.replace(params.lateral_limits, max_lat_accel=math.inf, max_lat_jerk=math.inf), params.vehicle)
         self._ratio = params.vehicle.steering_ratio
         self._compliance = params.vehicle.steer_compliance
+        self._untilt = 1.0 / params.vehicle.lat_accel_gain      # the accelerometer's reading of the body's roll
         self._inv_m = 1.0 / params.vehicle.mass
         self._limit = params.eps.torque_limit
         self._mode = Mode.OFF
@@ -237,6 +238,7 @@ class Chain:
          mode, angle_target, path_age) = inp
         raw_yaw_rate = yaw_rate
         yaw_rate -= self.path.yaw_bias         # the gyro's offset, learnt from the camera's heading
+        lat_accel *= self._untilt              # the tyres' acceleration: the sensor rolls with the body
         ratio = self._ratio
         give = self._compliance * lat_accel if _isfinite(lat_accel) else 0.0
         delta = steer_angle / ratio - give

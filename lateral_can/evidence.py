@@ -198,9 +198,13 @@ def _segments(t: np.ndarray, *signals: np.ndarray, settle: float = 0.0) -> list[
 
 
 def bank_segments(name: str, seed: int = 0) -> list[dict[str, float]]:
-    """Per stretch of constant bank (and speed and curvature), from 3 s after it begins (the
-    metric's settling, sim.compute_metrics): the true bank and the max |estimate - truth|."""
-    tr = simulate(name, seed).trace
+    """`bank_errors` of the scenario's run."""
+    return bank_errors(simulate(name, seed).trace)
+
+
+def bank_errors(tr: Mapping[str, np.ndarray]) -> list[dict[str, float]]:
+    """Per stretch of constant bank (and speed and curvature) of a run's trace, from 3 s after it
+    begins (the metric's settling, sim.compute_metrics): the true bank and the max |estimate - truth|."""
     out = []
     for i0, i1 in _segments(tr["t"], tr["bank"], settle=3.0):
         err = np.abs(tr["bank_est"][i0:i1] - tr["bank"][i0:i1]) * DEG

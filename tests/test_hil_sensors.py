@@ -94,6 +94,23 @@ def test_accelerometer_on_a_bank_reads_tire_forces_not_gravity():
     assert abs(expected - x.v * x.yaw_rate) > 1.5
 
 
+def test_accelerometer_on_a_rolling_body_reads_the_tilt():
+    """A body rolling k per m/s^2 (vehicle.roll_gradient) tilts the sensor: on the same drive (a
+    held 4 N m from the EPS) the reading is the tyres' (F_yf + F_yr)/m times 1 + g*k, the truth's
+    lat_accel unchanged."""
+    k = 0.5 * DEG
+    rolling = EmulatorParams(car=dataclasses.replace(
+        EmulatorParams().car, vehicle=dataclasses.replace(EmulatorParams().car.vehicle, roll_gradient=k)))
+    quiet = quiet_params()
+    rolling = dataclasses.replace(rolling, sensors=quiet.sensors)
+    (flat_emu, flat), (roll_emu, tilted) = (collect(CRUISE, 8.0, p, torque=4.0) for p in (quiet, rolling))
+    assert roll_emu.truth().lat_accel == flat_emu.truth().lat_accel > 0.5     # the EPS's 4 N m turns the car
+    pairs = [(a, b) for (ra, ta, a), (rb, tb, b) in zip(flat, tilted) if ra == rb == "lat_accel" and abs(a) > 0.5]
+    assert len(pairs) > 100
+    for a, b in pairs:
+        assert b == pytest.approx(a * (1.0 + G * k), abs=0.011)       # the DBC's 0.01 m/s^2 steps
+
+
 def test_wheel_speeds_follow_speed_and_yaw_rate():
     emu, samples = collect(CRUISE, 2.3, quiet_params())
     last = {}

@@ -76,6 +76,11 @@ def test_parameters_are_validated():
             VehicleParams(steer_compliance=bad)
     rigid = VehicleParams(steer_compliance=0.0)
     assert rigid.steer_gradient() == rigid.understeer_gradient()
+    for bad in (-1e-4, 0.051, math.inf, math.nan):
+        with pytest.raises(ValueError, match="vehicle.roll_gradient"):
+            VehicleParams(roll_gradient=bad)
+    assert VehicleParams().lat_accel_gain == 1.0
+    assert VehicleParams(roll_gradient=0.01).lat_accel_gain == pytest.approx(1.0980665)
     with pytest.raises(ValueError, match="eps.inertia"):
         eps.EpsParams(inertia=0.0)
     with pytest.raises(ValueError, match="eps.friction"):

@@ -3,6 +3,7 @@ docs/paper_results.md).  One test per target; the docstring gives the value meas
 (seed 0, in-process).  Targets the plant does not meet are strict xfails with the reason,
 so that a fix shows up as an XPASS instead of going unnoticed."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 from lateral_can import evidence as ev
 from lateral_can.control.ttc_abs import ABSParams
 from lateral_can.scenarios import Scenario, load
-from lateral_can.sim import SimResult
+from lateral_can.sim import SimResult, run
 
 
 @pytest.fixture(scope="module")
@@ -127,6 +128,28 @@ def test_bank_error_within_1_deg_on_13_19_and_38():
     for bank in (13.0, 19.0, 38.0):
         assert by_bank[bank]["err_max_deg"] <= 1.0, bank
     assert max(s["err_max_deg"] for s in segments) <= 1.0
+
+
+def test_a_rolling_body_needs_its_roll_gradient_in_the_model():
+    """The emulated car's body rolling 0.5 deg per m/s^2 (its accelerometer reads the tilt, 1 + g*k
+    of the tyres' acceleration): with a model that does not know it the 19 deg bank of bank-13-19
+    reads 1.01 deg off at worst (0.38 on a body that does not roll); with the model's
+    vehicle.roll_gradient the car's, the chain takes the tilt out of the reading: 0.38 deg."""
+    k = math.radians(0.5)
+    spec = load("bank-13-19")
+
+    def worst_on_19(model_k: float) -> float:
+        config = ev.config_for(spec)
+        config = dataclasses.replace(config, chain=dataclasses.replace(
+            config.chain, vehicle=dataclasses.replace(config.chain.vehicle, roll_gradient=model_k)))
+        car = config.emulator.car
+        car = dataclasses.replace(car, vehicle=dataclasses.replace(car.vehicle, roll_gradient=k))
+        tr = run(spec, dataclasses.replace(config, emulator=dataclasses.replace(config.emulator, car=car))).trace
+        (seg,) = [s for s in ev.bank_errors(tr) if round(s["bank_deg"]) == 19]
+        return seg["err_max_deg"]
+
+    assert worst_on_19(0.0) >= 0.9
+    assert worst_on_19(k) <= 0.5
 
 
 def test_abs_curvature_estimate_within_5_percent_in_4_s():

@@ -54,7 +54,13 @@ class VehicleParams(FrozenParams):
     gear stiffness k at the pinion.  The default is the emulated car's (hil/eps.py k = 600 N m/rad,
     models/tire.py 0.03 + 0.02 m): 3.386e-4 rad/(m/s^2), a tenth of its tyres' K_us.  The chain
     (chain.py) turns the measured angle into the road-wheel angle and its command back with it;
-    the emulator ignores the field (its compliance is the gear's spring).  0: a rigid steering."""
+    the emulator ignores the field (its compliance is the gear's spring).  0: a rigid steering.
+
+    roll_gradient: the body rolls k per m/s^2 of lateral (tyre) acceleration, typically
+    0.005-0.012 rad/(m/s^2) (3-7 deg/g), and an accelerometer fixed to it reads a_y*(1 + g*k)
+    (small angles; `lat_accel_gain`).  The chain divides the reading by that gain; the emulator's
+    accelerometer applies it.  0 (the default, and the emulated car's): a body that does not roll
+    (docs/derivations/vehicle.md: 0.5 deg/(m/s^2) unmodelled puts the 19 deg bank 1 deg off)."""
 
     mass: float = 1600.0           # kg
     yaw_inertia: float = 2500.0    # kg m^2 (Iz)
@@ -65,6 +71,7 @@ class VehicleParams(FrozenParams):
     steering_ratio: float = 15.0   # steering-wheel (pinion) angle / road-wheel angle
     steer_compliance: float = 3.386e-4   # rad/(m/s^2), K_c: road-wheel angle the steering gives up per
                                    #   m/s^2 of lateral acceleration (delta = theta/i_s - K_c*a_y; below)
+    roll_gradient: float = 0.0     # rad/(m/s^2), k: body roll per m/s^2 of lateral acceleration (above)
     min_speed: float = 1.0         # m/s, below it the 1/v terms are held at this speed
 
     def __post_init__(self) -> None:
@@ -74,10 +81,17 @@ class VehicleParams(FrozenParams):
                 raise ValueError(f"vehicle.{name} must be a positive finite number, got {value!r}")
         if not (math.isfinite(self.steer_compliance) and self.steer_compliance >= 0.0):
             raise ValueError(f"vehicle.steer_compliance must be finite and >= 0, got {self.steer_compliance!r}")
+        if not (math.isfinite(self.roll_gradient) and 0.0 <= self.roll_gradient <= 0.05):
+            raise ValueError(f"vehicle.roll_gradient must be in [0, 0.05] rad/(m/s^2), got {self.roll_gradient!r}")
 
     @property
     def wheelbase(self) -> float:
         return self.lf + self.lr
+
+    @property
+    def lat_accel_gain(self) -> float:
+        """What a body-fixed accelerometer reads per m/s^2 of lateral acceleration: 1 + g*roll_gradient."""
+        return 1.0 + G * self.roll_gradient
 
     def coefficients(self) -> BicycleCoefficients:
         m, iz, lf, lr, cf, cr = self.mass, self.yaw_inertia, self.lf, self.lr, self.cf, self.cr
