@@ -299,6 +299,22 @@ def test_the_steering_model_is_the_steady_state_of_models_vehicle():
         assert r.pairs & PAIR_YAW_STEER
 
 
+def test_the_accelerometer_on_a_rolling_body_is_read_through_its_tilt():
+    # A body rolling k per m/s^2: the sensor reads a_y*(1 + g*k).  A monitor whose vehicle has the
+    # car's roll gradient agrees to the tight tolerance; one that does not know it sees r_a 5.1 % high.
+    tight = PlausibilityParams(tol_abs=1e-9, tol_rel=1e-12, bank_accel=1e-12)
+    rolling = VehicleParams(roll_gradient=math.radians(0.3))
+    v, kappa = 20.0, 0.004
+    delta = steady_state(CAR.coefficients(), v, kappa).delta
+    theta = CAR.steering_ratio * (delta + CAR.steer_compliance * v * v * kappa)
+    reading = v * v * kappa * rolling.lat_accel_gain
+    for model, pairs in ((rolling, 0), (CAR, PAIR_YAW_LAT | PAIR_LAT_STEER)):
+        mon = PlausibilityMonitor(tight, model)
+        for _ in range(5):
+            r = mon.step(DT, v * kappa, reading, v, theta)
+        assert r.pairs == pairs
+
+
 def test_bank_allowance_by_pair():
     # Steady cornering on a bank: a_y reads v*r - g*sin(bank), the steering follows the tire
     # force.  9 deg (the default's 1.5 m/s^2 is 8.8 deg) passes; 15 deg is seen.

@@ -20,7 +20,8 @@ each role is judged plausible or not, with a reason (docs/safety.md):
   long curve, after a step), so a stuck steering angle is left to the voting, which finds
   it as soon as the car turns without it.
 - INCONSISTENT: two-out-of-three voting over three yaw-rate estimates, all low-passed
-  (filter_tau): the measured r, r_a = a_y/v and the steering model's steady-state
+  (filter_tau): the measured r, r_a = a_y/(v*(1 + g*k)) (k the body's roll gradient,
+  VehicleParams.lat_accel_gain) and the steering model's steady-state
   r_d = v*kappa_ss, where theta/steering_ratio = (L + K_us*v^2)*kappa_ss is
   models.vehicle.steady_state's relation (5.34) (L from VehicleParams, K_us its steer_gradient():
   the tyres' with the steering's compliance).  A road
@@ -172,6 +173,7 @@ class PlausibilityMonitor:
         self._wheelbase = vehicle.wheelbase
         self._k_us = vehicle.steer_gradient()
         self._ratio = vehicle.steering_ratio
+        self._untilt = 1.0 / vehicle.lat_accel_gain    # a_y of the tyres: the body's roll taken out of the reading
         self._bounds = ((-p.yaw_rate_max, p.yaw_rate_max, p.yaw_accel_max, p.yaw_rate_jump),
                         (-p.lat_accel_max, p.lat_accel_max, p.lat_jerk_max, p.lat_accel_jump),
                         (p.speed_min, p.speed_max, p.speed_accel_max, p.speed_jump),
@@ -326,7 +328,7 @@ class PlausibilityMonitor:
                 self._rd_f = rd_f = rd if rd_f != rd_f else rd_f + alpha * (rd - rd_f)
             else:
                 self._rd_f = rd_f = nan
-            ra_f = a_f / v
+            ra_f = a_f * self._untilt / v
             # Two out of three: pairs of yaw-rate estimates, tolerances with the bank shares.
             u = abs(self._k_us) * v * v / g
             bank = p.bank_accel / v

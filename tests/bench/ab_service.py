@@ -5,10 +5,11 @@ same machine in the same minutes: what tells a change of the code from the machi
 
 REV (a commit, e.g. the one tests/bench/recorded.json was recorded on) is checked out in a git
 worktree under the temporary directory and installed in a venv of its own, the compiled build as
-setup.py makes it (about 3 min the first time; the worktree and its venv are
-kept for the next call: `git worktree remove --force DIR` drops them).  Then each round runs `bench_service.py SECONDS auto 0` once with REV's
-build and once with this one, alternating which goes first.  Prints every run and the medians,
-and exits 1 when this checkout's median tick work p50 or p99 is 30 % above REV's.
+setup.py makes it (about 3 min the first time; the worktree and its venv are kept for the next
+call: `git worktree remove --force DIR` drops them).  Then each round runs `bench_service.py
+SECONDS auto 0` once with REV's build and once with this one, alternating which goes first.
+Prints every run and the medians, and exits 1 when this checkout's median tick work p50 or p99
+is 30 % above REV's.
 
 Tick work and lateness move with the machine's state (1.6x on an unchanged build within half an
 hour here, docs/performance.md) in a way the suite's CPU-bound reference loop does not follow;
