@@ -171,7 +171,7 @@ class Chain:
             dataclasses.replace(params.lateral_limits, max_lat_accel=math.inf, max_lat_jerk=math.inf), params.vehicle)
         self._ratio = params.vehicle.steering_ratio
         self._compliance = params.vehicle.steer_compliance
-        self._untilt = 1.0 / params.vehicle.lat_accel_gain      # the accelerometer's reading of the body's roll
+        self._untilt = 1.0 / params.vehicle.lat_accel_gain      # takes the body's roll out of the a_y reading
         self._inv_m = 1.0 / params.vehicle.mass
         self._limit = params.eps.torque_limit
         self._mode = Mode.OFF

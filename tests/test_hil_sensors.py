@@ -99,10 +99,9 @@ def test_accelerometer_on_a_rolling_body_reads_the_tilt():
     held 4 N m from the EPS) the reading is the tyres' (F_yf + F_yr)/m times 1 + g*k, the truth's
     lat_accel unchanged."""
     k = 0.5 * DEG
-    rolling = EmulatorParams(car=dataclasses.replace(
-        EmulatorParams().car, vehicle=dataclasses.replace(EmulatorParams().car.vehicle, roll_gradient=k)))
     quiet = quiet_params()
-    rolling = dataclasses.replace(rolling, sensors=quiet.sensors)
+    rolling = dataclasses.replace(quiet, car=dataclasses.replace(
+        quiet.car, vehicle=dataclasses.replace(quiet.car.vehicle, roll_gradient=k)))
     (flat_emu, flat), (roll_emu, tilted) = (collect(CRUISE, 8.0, p, torque=4.0) for p in (quiet, rolling))
     assert roll_emu.truth().lat_accel == flat_emu.truth().lat_accel > 0.5     # the EPS's 4 N m turns the car
     pairs = [(a, b) for (ra, ta, a), (rb, tb, b) in zip(flat, tilted) if ra == rb == "lat_accel" and abs(a) > 0.5]

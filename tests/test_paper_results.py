@@ -134,7 +134,7 @@ def test_a_rolling_body_needs_its_roll_gradient_in_the_model():
     """The emulated car's body rolling 0.5 deg per m/s^2 (its accelerometer reads the tilt, 1 + g*k
     of the tyres' acceleration): with a model that does not know it the 19 deg bank of bank-13-19
     reads 1.01 deg off at worst (0.38 on a body that does not roll); with the model's
-    vehicle.roll_gradient the car's, the chain takes the tilt out of the reading: 0.38 deg."""
+    vehicle.roll_gradient the car's, the chain takes the tilt out of the reading: 0.34 deg."""
     k = math.radians(0.5)
     spec = load("bank-13-19")
 

@@ -59,8 +59,9 @@ class VehicleParams(FrozenParams):
     roll_gradient: the body rolls k per m/s^2 of lateral (tyre) acceleration, typically
     0.005-0.012 rad/(m/s^2) (3-7 deg/g), and an accelerometer fixed to it reads a_y*(1 + g*k)
     (small angles; `lat_accel_gain`).  The chain and the sensor plausibility divide the reading by
-    that gain; the emulator's accelerometer applies it.  0 (the default, and the emulated car's): a body that does not roll
-    (docs/derivations/vehicle.md: 0.5 deg/(m/s^2) unmodelled puts the 19 deg bank 1 deg off)."""
+    that gain; the emulator's accelerometer applies it.  0 (the default, and the emulated car's):
+    a body that does not roll (docs/derivations/vehicle.md: 0.5 deg/(m/s^2) unmodelled puts the
+    19 deg bank 1 deg off)."""
 
     mass: float = 1600.0           # kg
     yaw_inertia: float = 2500.0    # kg m^2 (Iz)

@@ -26,8 +26,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+from bench_suite import REGRESSION
+
 REPO = Path(__file__).resolve().parents[2]
-REGRESSION = 0.30
 _LINE = re.compile(r"late p50 (?P<late50>[\d.]+) p99 (?P<late99>[\d.]+) max [\d.]+ ms, "
                    r"work p50 (?P<work50>[\d.]+) p99 (?P<work99>[\d.]+) max [\d.]+ us")
 
